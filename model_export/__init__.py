@@ -1,0 +1,1 @@
+"""Training, evaluation and ONNX export of GMFlow (needs the ``train`` extra: torch, onnx)."""

@@ -1,0 +1,72 @@
+"""Sample shards on disk -> torch batches (with photometric augmentation of the target)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from model_export.synth import SHARD_KEYS
+
+
+class ShardDataset:
+    """All shards of a folder held in memory; ``refresh()`` picks up shards written since.
+
+    Holding them in RAM is deliberate: a 128^2 sample is ~170 kB, so 30k samples fit in ~5 GB,
+    and rendering never competes with training for the two cores (shards are pre-generated).
+    """
+
+    def __init__(self, folder: Path, keys: tuple[str, ...] = SHARD_KEYS, max_samples: int | None = None) -> None:
+        self.folder, self.keys, self.max_samples = Path(folder), keys, max_samples
+        self._loaded: set[str] = set()
+        self.arrays: dict[str, np.ndarray] = {}
+        self.refresh()
+
+    def refresh(self) -> int:
+        new = sorted(p for p in self.folder.glob("shard_*.npz") if p.name not in self._loaded)
+        parts: dict[str, list[np.ndarray]] = {k: [self.arrays[k]] if k in self.arrays else [] for k in self.keys}
+        for path in new:
+            if self.max_samples is not None and len(self) >= self.max_samples:
+                break
+            try:
+                with np.load(path) as shard:
+                    for k in self.keys:
+                        parts[k].append(shard[k])
+            except (OSError, ValueError, EOFError):  # a shard still being written
+                continue
+            self._loaded.add(path.name)
+            self.arrays = {k: np.concatenate(v) for k, v in parts.items()}
+            parts = {k: [self.arrays[k]] for k in self.keys}
+        if self.max_samples is not None and len(self) > self.max_samples:
+            self.arrays = {k: v[: self.max_samples] for k, v in self.arrays.items()}
+        return len(self)
+
+    def __len__(self) -> int:
+        return 0 if not self.arrays else len(self.arrays["diameter"])
+
+    def batch(self, indices: np.ndarray) -> dict[str, torch.Tensor]:
+        out = {}
+        for k in self.keys:
+            a = self.arrays[k][indices]
+            if k in ("target", "source"):
+                out[k] = torch.from_numpy(a).permute(0, 3, 1, 2).float()  # (B, 3, S, S) in [0, 255]
+            else:
+                out[k] = torch.from_numpy(np.ascontiguousarray(a))
+        return out
+
+
+def augment_target(target: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+    """Photometric jitter of the real crop only (the render is always clean): per-image gain
+    and bias, per-channel gain, contrast about the mean, Gaussian noise.  (B, 3, S, S) [0, 255]."""
+    b = target.shape[0]
+    shape = (b, 1, 1, 1)
+    gain = torch.empty(shape).uniform_(0.75, 1.25, generator=generator)
+    channel = torch.empty(b, 3, 1, 1).uniform_(0.9, 1.1, generator=generator)
+    bias = torch.empty(shape).uniform_(-20, 20, generator=generator)
+    contrast = torch.empty(shape).uniform_(0.75, 1.25, generator=generator)
+    mean = target.mean(dim=(1, 2, 3), keepdim=True)
+    x = (target - mean) * contrast + mean
+    x = x * gain * channel + bias
+    x = x + torch.randn(target.shape, generator=generator) * torch.empty(shape).uniform_(0, 6, generator=generator)
+    return x.clamp(0, 255)

@@ -1,0 +1,273 @@
+"""Synthetic training and benchmark data rendered with the service's own renderer and crop.
+
+One sample mimics one service request: a 640x480 camera image of a procedural object (random
+pose at 0.4-1.2 m, random lighting, photo-like noise background, occluders in front of it,
+truncation at the image border), a noisy initial pose (Euler N(0, 15 deg) per axis rejected
+beyond 45 deg, translation N(0, (1, 1, 5) cm)), the crop around the *initial* pose computed by
+:func:`service.geometry.compute_crop` and resampled with :func:`service.geometry.warp_to_crop`
+exactly as the service does, and the source render at the initial pose with ``K_crop``, a black
+background and the service's fixed lighting.  The ground-truth flow is derived in training
+from the source depth and the two poses (:mod:`model_export.torch_geometry`).
+
+Everything is a function of ``(split seed, sample index)``: shards are reproducible.
+Rendering needs a GL context, which does not survive ``fork``: shards are written by
+``spawn`` workers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from model_export.shapes import HELD_OUT_SHAPE_OFFSET, TRAIN_SHAPES, make_shape, mesh_diameter, sample_surface_points
+from service.geometry import compute_crop, euler_to_matrix, make_pose, warp_to_crop
+from service.rendering import FIXED_LIGHTING, Lighting, Renderer, SceneItem
+
+IMAGE_WIDTH, IMAGE_HEIGHT = 640, 480
+FOCAL = 572.4  # LINEMOD-like camera
+NUM_POINTS = 1000  # model points per sample for the point-matching loss
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    crop_size: int = 128
+    crop_scale: tuple[float, float] = (1.1, 1.4)  # random in training; the benchmark fixes 1.2
+    depth_range: tuple[float, float] = (0.4, 1.2)
+    rot_noise_deg: float = 15.0
+    rot_noise_max_deg: float = 45.0
+    trans_noise_m: tuple[float, float, float] = (0.01, 0.01, 0.05)
+    occluder_prob: float = 0.6
+    min_visible: float = 0.2
+    shape_offset: int = 0  # 0 = training shapes; HELD_OUT_SHAPE_OFFSET = benchmark shapes
+    num_shapes: int = TRAIN_SHAPES
+
+
+def synth_v1_config() -> SynthConfig:
+    """The public benchmark: held-out shapes, fixed inference crop scale."""
+    return SynthConfig(crop_scale=(1.2, 1.2), shape_offset=HELD_OUT_SHAPE_OFFSET, num_shapes=60)
+
+
+def sample_initial_pose(pose_gt: np.ndarray, rng: np.random.Generator, cfg: SynthConfig) -> np.ndarray:
+    """Perturb the ground truth like SCFlow/CosyPose: Euler noise in the camera frame about the
+    object's centre (rejected beyond ``rot_noise_max_deg``), Gaussian translation noise."""
+    while True:
+        angles = rng.normal(scale=np.radians(cfg.rot_noise_deg), size=3)
+        r_noise = euler_to_matrix(angles)
+        angle = np.degrees(np.arccos(np.clip((np.trace(r_noise) - 1) / 2, -1, 1)))
+        if angle <= cfg.rot_noise_max_deg:
+            break
+    t = pose_gt[:3, 3] + rng.normal(scale=cfg.trans_noise_m)
+    t[2] = max(t[2], 0.1)
+    return make_pose(r_noise @ pose_gt[:3, :3], t)
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    w, x, y, z = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def random_background(rng: np.random.Generator, width: int, height: int) -> np.ndarray:
+    """Photo-like clutter: smooth colour noise, random shapes and lines, sensor-like grain."""
+    low = rng.uniform(0, 255, size=(int(rng.integers(2, 12)), int(rng.integers(2, 12)), 3)).astype(np.float32)
+    img = cv2.resize(low, (width, height), interpolation=cv2.INTER_CUBIC)
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    for _ in range(int(rng.integers(5, 40))):
+        colour = tuple(int(c) for c in rng.integers(0, 256, size=3))
+        kind = rng.integers(0, 3)
+        x, y = int(rng.integers(0, width)), int(rng.integers(0, height))
+        if kind == 0:
+            cv2.rectangle(img, (x, y), (x + int(rng.integers(5, 200)), y + int(rng.integers(5, 200))), colour, -1)
+        elif kind == 1:
+            cv2.circle(img, (x, y), int(rng.integers(3, 80)), colour, -1)
+        else:
+            cv2.line(img, (x, y), (int(rng.integers(0, width)), int(rng.integers(0, height))), colour, int(rng.integers(1, 8)))
+    grain = np.empty(img.shape, dtype=np.int16)
+    cv2.setRNGSeed(int(rng.integers(0, 2**31)))  # seeded per sample: shards stay reproducible
+    cv2.randn(grain, 0, float(rng.uniform(2, 12)))  # cv2's RNG: ~10x faster than numpy's here
+    return cv2.add(img.astype(np.int16), grain).clip(0, 255).astype(np.uint8)
+
+
+def random_lighting(rng: np.random.Generator) -> Lighting:
+    direction = rng.normal(size=3)
+    direction[2] = abs(direction[2]) + 0.3  # light from roughly behind the camera
+    return Lighting(
+        ambient=float(rng.uniform(0.25, 0.8)),
+        directional=float(rng.uniform(0.8, 3.5)),
+        direction_cam=tuple(direction / np.linalg.norm(direction)),
+        colour=tuple(rng.uniform(0.8, 1.0, size=3)),
+    )
+
+
+class SampleGenerator:
+    """Renders samples; owns a renderer, so use one generator per process/thread."""
+
+    def __init__(self, cfg: SynthConfig) -> None:
+        self.cfg = cfg
+        self.renderer = Renderer(IMAGE_WIDTH, IMAGE_HEIGHT, max_meshes=cfg.num_shapes)
+        self._meshes: dict[int, tuple] = {}
+
+    def _shape(self, shape_seed: int):
+        if shape_seed not in self._meshes:
+            if len(self._meshes) > 2000:  # bound memory; all training shapes fit
+                self._meshes.pop(next(iter(self._meshes)))
+            mesh = make_shape(shape_seed)
+            points = sample_surface_points(mesh, NUM_POINTS, seed=shape_seed)
+            diameter = mesh_diameter(mesh.vertices)
+            self._meshes[shape_seed] = (mesh, points, diameter)
+        return self._meshes[shape_seed]
+
+    def generate(self, rng: np.random.Generator, full_image: bool = False) -> dict:
+        cfg = self.cfg
+        shape_seed = cfg.shape_offset + int(rng.integers(0, cfg.num_shapes))
+        mesh, points, diameter = self._shape(shape_seed)
+        K = np.array([[FOCAL, 0, IMAGE_WIDTH / 2 + rng.normal(scale=5)],
+                      [0, FOCAL, IMAGE_HEIGHT / 2 + rng.normal(scale=5)], [0, 0, 1.0]])
+        for _attempt in range(20):
+            z = rng.uniform(*cfg.depth_range)
+            # object centre anywhere in the image, so that some are truncated by the border
+            u, v = rng.uniform(0, IMAGE_WIDTH), rng.uniform(0, IMAGE_HEIGHT)
+            centre = np.array([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z])
+            pose_gt = make_pose(random_rotation(rng), centre)
+            items = [SceneItem(shape_seed, mesh, pose_gt)]
+            if rng.random() < cfg.occluder_prob:
+                for _ in range(int(rng.integers(1, 3))):
+                    occ_seed = int(rng.integers(0, 10_000_000))
+                    occ_key = cfg.shape_offset + occ_seed % cfg.num_shapes
+                    occ_mesh = self._shape(occ_key)[0]
+                    target = centre + rng.normal(scale=diameter * 0.35, size=3)
+                    frac = rng.uniform(0.55, 0.9)
+                    items.append(SceneItem(occ_key, occ_mesh, make_pose(random_rotation(rng), target * frac)))
+            obj_only = self.renderer.render(items[:1], K, depth_only=True)
+            if not obj_only.mask.any():
+                continue
+            scene = self.renderer.render(items, K, lighting=random_lighting(rng))
+            visible = obj_only.mask & (np.abs(scene.depth - obj_only.depth) < 1e-4)
+            # Visible fraction over the whole projection, border truncation included.
+            total = self._full_projection_area(items[0], K)
+            visib_fract = min(1.0, float(visible.sum()) / max(total, 1.0))
+            if visib_fract >= cfg.min_visible:
+                break
+        else:
+            raise RuntimeError("could not place a sufficiently visible object in 20 attempts")
+        background = random_background(rng, IMAGE_WIDTH, IMAGE_HEIGHT)
+        image = np.where(scene.mask[..., None], scene.rgb, background)
+        image = _photometric_jitter(image, rng)
+
+        pose_init = sample_initial_pose(pose_gt, rng, cfg)
+        crop = compute_crop(K, pose_init, points, cfg.crop_size, scale=float(rng.uniform(*cfg.crop_scale)))
+        target_crop = warp_to_crop(image, crop)
+        source = self.renderer.render([SceneItem(shape_seed, mesh, pose_init)], crop.K_crop, cfg.crop_size, cfg.crop_size,
+                                      lighting=FIXED_LIGHTING)
+        sample = {
+            "target": target_crop,
+            "source": source.rgb,
+            "source_depth": source.depth,
+            "K_crop": crop.K_crop.astype(np.float32),
+            "K": K.astype(np.float32),
+            "pose_init": pose_init.astype(np.float32),
+            "pose_gt": pose_gt.astype(np.float32),
+            "points": points.astype(np.float32),
+            "diameter": np.float32(diameter),
+            "visib_fract": np.float32(visib_fract),
+            "shape_seed": np.int64(shape_seed),
+        }
+        if full_image:
+            sample["image"] = image
+        return sample
+
+    def _full_projection_area(self, item: SceneItem, K: np.ndarray) -> float:
+        """Object pixels over a field of view twice the image's (so border-truncated parts
+        count), rendered at half resolution into the same viewport: area x4."""
+        half = np.diag([0.5, 0.5, 1.0]) @ K
+        half[0, 2] += IMAGE_WIDTH / 4
+        half[1, 2] += IMAGE_HEIGHT / 4
+        wide = self.renderer.render([item], half, depth_only=True)
+        return 4.0 * float(wide.mask.sum())
+
+    def close(self) -> None:
+        self.renderer.close()
+
+
+def _photometric_jitter(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    gain = rng.uniform(0.7, 1.3) * rng.uniform(0.85, 1.15, size=3)
+    img = cv2.convertScaleAbs(image.astype(np.float32) * gain.astype(np.float32), alpha=1.0, beta=float(rng.uniform(-25, 25)))
+    if rng.random() < 0.3:
+        img = cv2.GaussianBlur(img, (0, 0), rng.uniform(0.3, 1.2))
+    noise = np.empty(img.shape, dtype=np.int16)
+    cv2.setRNGSeed(int(rng.integers(0, 2**31)))
+    cv2.randn(noise, 0, float(rng.uniform(0, 6)))
+    return cv2.add(img.astype(np.int16), noise).clip(0, 255).astype(np.uint8)
+
+
+# ----------------------------------------------------------------------------- shards
+
+SHARD_KEYS = ("target", "source", "source_depth", "K_crop", "K", "pose_init", "pose_gt", "points",
+              "diameter", "visib_fract", "shape_seed")
+
+
+def write_shard(args: tuple[SynthConfig, int, int, int, str, bool]) -> str:
+    cfg, seed, shard_index, size, out_dir, full_image = args
+    gen = SampleGenerator(cfg)
+    samples = [gen.generate(np.random.default_rng([seed, shard_index, i]), full_image=full_image)
+               for i in range(size)]
+    gen.close()
+    keys = SHARD_KEYS + (("image",) if full_image else ())
+    path = Path(out_dir) / f"shard_{shard_index:05d}.npz"
+    np.savez(path, **{k: np.stack([s[k] for s in samples]) for k in keys})
+    return str(path)
+
+
+def generate_shards(out_dir: Path, cfg: SynthConfig, seed: int, num_samples: int, shard_size: int,
+                    workers: int, full_image: bool = False) -> list[str]:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    num_shards = (num_samples + shard_size - 1) // shard_size
+    todo = []
+    for i in range(num_shards):
+        size = min(shard_size, num_samples - i * shard_size)
+        if not (out_dir / f"shard_{i:05d}.npz").exists():  # resumable
+            todo.append((cfg, seed, i, size, str(out_dir), full_image))
+    (out_dir / "config.json").write_text(json.dumps({"synth": asdict(cfg), "seed": seed, "num_samples": num_samples,
+                                                     "shard_size": shard_size, "full_image": full_image}, indent=1))
+    from tqdm import tqdm
+
+    ctx = mp.get_context("spawn")  # GL contexts do not survive fork
+    with ctx.Pool(workers) as pool:
+        paths = list(tqdm(pool.imap_unordered(write_shard, todo), total=len(todo), desc="shards"))
+    return sorted(paths)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description="Render synthetic GMFlow training/benchmark shards.")
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--split", choices=["train", "synth-v1"], default="train")
+    parser.add_argument("--num-samples", type=int, default=20000)
+    parser.add_argument("--shard-size", type=int, default=250)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--seed", type=int, default=None, help="default: 0 for train, 2024 for synth-v1")
+    parser.add_argument("--crop-size", type=int, default=128)
+    args = parser.parse_args(argv)
+    if args.split == "train":
+        cfg, seed, full = SynthConfig(crop_size=args.crop_size), 0 if args.seed is None else args.seed, False
+    else:
+        cfg, seed, full = synth_v1_config(), 2024 if args.seed is None else args.seed, True
+        cfg = SynthConfig(**{**asdict(cfg), "crop_size": args.crop_size})
+    t0 = time.time()
+    generate_shards(args.out, cfg, seed, args.num_samples, args.shard_size, args.workers, full_image=full)
+    print(f"wrote {args.num_samples} samples to {args.out} in {time.time() - t0:.0f} s")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,216 @@
+"""Train GMFlow on pre-rendered shards (paper recipe, sized for the machine at hand).
+
+    python -m model_export.train --data data/train --val data/synth-v1 --out runs/small --steps 8000
+
+Resumes from ``<out>/last.pt`` when it exists.  Every checkpoint carries the model and
+training configs (plain dicts, loadable with ``torch.load(weights_only=True)``).  On several
+GPUs run it under ``torchrun``: each rank trains on its own slice of the batch stream and
+gradients are averaged (DistributedDataParallel); on one CPU it runs as is.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from model_export.data import ShardDataset, augment_target
+from model_export.losses import sequence_loss
+from model_export.network import VARIANTS, GMFlow, GMFlowConfig, build_model
+
+
+@dataclass
+class TrainConfig:
+    data: str = "data/train"
+    val: str = ""  # shard folder for the periodic validation (e.g. synth-v1); empty = none
+    out: str = "runs/gmflow-small"
+    variant: str = "gmflow-small"
+    use_gmc: bool = True
+    shape_constraint: bool = True
+    steps: int = 8000
+    batch_size: int = 8
+    iterations: int = 4  # N refinement steps unrolled in training
+    lr: float = 4e-4
+    weight_decay: float = 1e-4
+    betas: tuple[float, float] = (0.9, 0.999)
+    eps: float = 1e-8
+    pct_warmup: float = 0.05
+    grad_clip: float = 10.0
+    gamma: float = 0.8
+    flow_weight: float = 0.1
+    bf16: bool = True  # CPU autocast for the convolutions; geometry and correlation stay fp32
+    threads: int = 0  # 0 = torch default
+    seed: int = 0
+    checkpoint_every_s: float = 300.0
+    val_every: int = 1000
+    val_samples: int = 96
+    log_every: int = 25
+    extra: dict = field(default_factory=dict)
+
+
+def model_config(tc: TrainConfig) -> GMFlowConfig:
+    return VARIANTS[tc.variant](use_gmc=tc.use_gmc, shape_constraint=tc.shape_constraint)
+
+
+def load_checkpoint(path: str | Path, map_location: str = "cpu") -> dict:
+    """Checkpoints are plain tensors and dicts: never unpickle arbitrary objects."""
+    return torch.load(path, map_location=map_location, weights_only=True)
+
+
+def model_from_checkpoint(path: str | Path) -> tuple[GMFlow, dict]:
+    ckpt = load_checkpoint(path)
+    model = build_model(GMFlowConfig.from_dict(ckpt["model_config"]))
+    model.load_state_dict(ckpt["model"])
+    model.eval()
+    return model, ckpt
+
+
+def make_scheduler(opt: torch.optim.Optimizer, tc: TrainConfig) -> torch.optim.lr_scheduler.OneCycleLR:
+    return torch.optim.lr_scheduler.OneCycleLR(
+        opt, max_lr=tc.lr, total_steps=tc.steps + 10, pct_start=tc.pct_warmup,
+        anneal_strategy="linear", cycle_momentum=False)
+
+
+@torch.no_grad()
+def validate(model: GMFlow, val: ShardDataset, tc: TrainConfig) -> dict[str, float]:
+    """ADD recall at 0.1 d (model points, no symmetry) at N = 1 and tc.iterations."""
+    model.eval()
+    n = min(len(val), tc.val_samples)
+    hits = {1: 0, tc.iterations: 0}
+    init_hits = 0
+    for start in range(0, n, 16):
+        b = val.batch(np.arange(start, min(start + 16, n)))
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=tc.bf16):
+            out = model(b["target"], b["source"], b["source_depth"], b["K_crop"], b["pose_init"], tc.iterations)
+        pts, d = b["points"], b["diameter"]
+
+        def add(pose):
+            gt = pts @ b["pose_gt"][:, :3, :3].transpose(1, 2) + b["pose_gt"][:, None, :3, 3]
+            pr = pts @ pose[:, :3, :3].transpose(1, 2) + pose[:, None, :3, 3]
+            return (pr - gt).norm(dim=-1).mean(-1) < 0.1 * d
+
+        init_hits += int(add(b["pose_init"]).sum())
+        for k in hits:
+            hits[k] += int(add(out.poses[k - 1]).sum())
+    model.train()
+    return {"val_add01_init": init_hits / n, **{f"val_add01_n{k}": v / n for k, v in hits.items()}}
+
+
+def train(tc: TrainConfig) -> Path:
+    distributed = "RANK" in os.environ and "WORLD_SIZE" in os.environ
+    rank = 0
+    if distributed:  # torchrun: one process per GPU (or CPU rank with gloo)
+        backend = "nccl" if torch.cuda.is_available() else "gloo"
+        torch.distributed.init_process_group(backend)
+        rank = torch.distributed.get_rank()
+    if tc.threads:
+        torch.set_num_threads(tc.threads)
+    out = Path(tc.out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(tc.seed + rank)
+    cfg = model_config(tc)
+    model = build_model(cfg)
+    opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, betas=tc.betas, eps=tc.eps, weight_decay=tc.weight_decay)
+    sched = make_scheduler(opt, tc)
+    step = 0
+    last = out / "last.pt"
+    if last.exists():
+        ckpt = load_checkpoint(last)
+        model.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["optimizer"])
+        sched.load_state_dict(ckpt["scheduler"])
+        step = int(ckpt["step"])
+        print(f"resumed from {last} at step {step}")
+    train_model = torch.nn.parallel.DistributedDataParallel(model) if distributed else model
+    data = ShardDataset(Path(tc.data))
+    val = ShardDataset(Path(tc.val), max_samples=tc.val_samples) if tc.val else None
+    rng = np.random.default_rng([tc.seed, rank, step])
+    gen = torch.Generator().manual_seed(tc.seed * 1000 + step + rank)
+    log_path = out / "metrics.csv"
+    new_log = not log_path.exists()
+    log_file = open(log_path, "a", newline="")
+    writer = csv.writer(log_file)
+    if new_log:
+        writer.writerow(["step", "loss", "pose", "flow_px", "lr", "s_per_step", "samples", "wall_s",
+                         "val_add01_init", "val_add01_n1", f"val_add01_n{tc.iterations}"])
+    (out / "train_config.json").write_text(json.dumps(asdict(tc), indent=1))
+
+    def save(path: Path) -> None:
+        torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                    "step": step, "model_config": cfg.to_dict(), "train_config": asdict(tc)}, str(path) + ".tmp")
+        os.replace(str(path) + ".tmp", path)
+
+    from tqdm import tqdm
+
+    bar = tqdm(total=tc.steps, initial=step, mininterval=30, disable=rank != 0)
+    last_ckpt = time.time()
+    t_start = time.time()
+    acc = {"loss": 0.0, "pose": 0.0, "flow_px": 0.0}
+    t_window = time.time()
+    model.train()
+    while step < tc.steps:
+        if step % 200 == 0:
+            data.refresh()
+        idx = rng.integers(0, len(data), size=tc.batch_size)
+        b = data.batch(idx)
+        target = augment_target(b["target"], gen)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=tc.bf16):
+            result = train_model(target, b["source"], b["source_depth"], b["K_crop"], b["pose_init"], tc.iterations)
+        loss, parts = sequence_loss(result, b, tc.gamma, tc.flow_weight)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
+        opt.step()
+        sched.step()
+        step += 1
+        for k in acc:
+            acc[k] += parts[k]
+        bar.update(1)
+        if rank == 0 and step % tc.log_every == 0:
+            dt = (time.time() - t_window) / tc.log_every
+            row = [step] + [round(acc[k] / tc.log_every, 5) for k in ("loss", "pose", "flow_px")]
+            row += [f"{sched.get_last_lr()[0]:.3e}", round(dt, 3), len(data), round(time.time() - t_start)]
+            vals = ["", "", ""]
+            if val is not None and step % tc.val_every == 0:
+                v = validate(model, val, tc)
+                vals = [round(v["val_add01_init"], 4), round(v["val_add01_n1"], 4), round(v[f"val_add01_n{tc.iterations}"], 4)]
+                save(out / f"step_{step:06d}.pt")
+            writer.writerow(row + vals)
+            log_file.flush()
+            bar.set_postfix(loss=row[1], pose=row[2], flow=row[3], s_step=row[5], val=vals[2])
+            acc = {k: 0.0 for k in acc}
+            t_window = time.time()
+        if rank == 0 and time.time() - last_ckpt > tc.checkpoint_every_s:
+            save(last)
+            last_ckpt = time.time()
+    if rank == 0:
+        save(last)
+    log_file.close()
+    return last
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description="Train GMFlow on synthetic (or BOP-converted) shards.")
+    defaults = TrainConfig()
+    for name, value in asdict(defaults).items():
+        if name == "extra" or isinstance(value, tuple):
+            continue
+        flag = "--" + name.replace("_", "-")
+        if isinstance(value, bool):
+            parser.add_argument(flag, type=lambda s: s.lower() in ("1", "true", "yes"), default=value)
+        else:
+            parser.add_argument(flag, type=type(value), default=value)
+    args = parser.parse_args(argv)
+    tc = TrainConfig(**vars(args))
+    print(f"training -> {train(tc)}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,182 @@
+"""Object catalog: a BOP-format ``models/`` folder with a bounded mesh cache.
+
+Layout (BOP): ``models_info.json`` maps object ids (strings, e.g. ``"1"``) to ``diameter``
+(mm), optional ``symmetries_discrete`` (flattened 4x4, mm) and ``symmetries_continuous``
+(``axis``, ``offset`` in mm), and an optional ``name``; meshes are ``obj_{id:06d}.ply`` (or
+``.obj`` / ``.glb``) in millimetres with vertex colours or textures.  Everything is converted
+to metres once, here, at the edge.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from service.errors import ModelError, NotFound
+from service.metrics import symmetry_transforms
+
+MESH_EXTENSIONS = (".ply", ".obj", ".glb")
+MM_TO_M = 1e-3
+
+
+@dataclass(frozen=True)
+class ObjectInfo:
+    object_id: str
+    name: str
+    diameter: float  # metres
+    symmetries_discrete: tuple[np.ndarray, ...]  # 4x4, metres
+    symmetries_continuous: tuple[dict, ...]  # axis, offset (metres)
+    mesh_path: Path
+
+    @property
+    def symmetric(self) -> bool:
+        return bool(self.symmetries_discrete or self.symmetries_continuous)
+
+
+@dataclass(frozen=True)
+class ObjectModel:
+    """A loaded object, read only and shared by all threads."""
+
+    info: ObjectInfo
+    mesh: object  # trimesh.Trimesh in metres
+    points: np.ndarray  # (num_points, 3) surface samples, metres (metrics, crops)
+    bbox_corners: np.ndarray  # (8, 3) metres
+    symmetries: tuple[np.ndarray, ...]  # all symmetry transforms incl. identity
+    nbytes: int
+
+    @property
+    def vertex_count(self) -> int:
+        return len(self.mesh.vertices)
+
+    @property
+    def face_count(self) -> int:
+        return len(self.mesh.faces)
+
+
+class ObjectCatalog:
+    """Reads ``models_info.json`` at construction (fail fast) and loads meshes lazily into an
+    LRU cache bounded by ``max_cache_bytes``.  Thread-safe."""
+
+    def __init__(self, models_dir: str | Path, max_cache_bytes: int = 512 * 2**20, num_points: int = 1000) -> None:
+        self.root = Path(models_dir).resolve()
+        self.max_cache_bytes = max_cache_bytes
+        self.num_points = num_points
+        info_path = self.root / "models_info.json"
+        if not info_path.is_file():
+            raise ModelError(f"objects folder {self.root} has no models_info.json")
+        try:
+            raw = json.loads(info_path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ModelError(f"{info_path}: not valid JSON ({exc})") from exc
+        if not isinstance(raw, dict):
+            raise ModelError(f"{info_path}: expected an object keyed by object id")
+        self._infos = {str(k): self._parse_info(str(k), v, info_path) for k, v in raw.items()}
+        self._cache: OrderedDict[str, ObjectModel] = OrderedDict()
+        self._cache_bytes = 0
+        self._lock = threading.Lock()
+        self._load_locks: dict[str, threading.Lock] = {k: threading.Lock() for k in self._infos}
+        self.hits = 0
+        self.misses = 0
+
+    # -------------------------------------------------------------- info
+
+    def _parse_info(self, object_id: str, entry: dict, info_path: Path) -> ObjectInfo:
+        where = f"{info_path.name} entry {object_id!r}"
+        if not object_id.isdigit():
+            raise ModelError(f"{where}: object ids must be non-negative integers (BOP)")
+        if not isinstance(entry, dict) or "diameter" not in entry:
+            raise ModelError(f"{where}: missing 'diameter'")
+        diameter = float(entry["diameter"]) * MM_TO_M
+        if not np.isfinite(diameter) or diameter <= 0:
+            raise ModelError(f"{where}: 'diameter' must be positive")
+        discrete = []
+        for sym in entry.get("symmetries_discrete", []):
+            m = np.asarray(sym, dtype=np.float64).reshape(4, 4).copy()
+            m[:3, 3] *= MM_TO_M
+            discrete.append(m)
+        continuous = tuple(
+            {"axis": np.asarray(s["axis"], dtype=np.float64), "offset": np.asarray(s.get("offset", (0, 0, 0)), dtype=np.float64) * MM_TO_M}
+            for s in entry.get("symmetries_continuous", [])
+        )
+        return ObjectInfo(object_id=object_id, name=str(entry.get("name", f"obj_{int(object_id):06d}")), diameter=diameter,
+                          symmetries_discrete=tuple(discrete), symmetries_continuous=continuous,
+                          mesh_path=self._mesh_path(object_id, where))
+
+    def _mesh_path(self, object_id: str, where: str) -> Path:
+        stem = f"obj_{int(object_id):06d}"
+        for ext in MESH_EXTENSIONS:
+            candidate = (self.root / (stem + ext)).resolve()
+            # resolve() follows symlinks: a link pointing outside the folder is refused
+            if candidate.is_file():
+                if not candidate.is_relative_to(self.root):
+                    raise ModelError(f"{where}: mesh {candidate} lies outside {self.root}")
+                return candidate
+        raise ModelError(f"{where}: no mesh file {stem}{{{','.join(MESH_EXTENSIONS)}}} in {self.root}")
+
+    def ids(self) -> list[str]:
+        return sorted(self._infos, key=int)
+
+    def info(self, object_id: str) -> ObjectInfo:
+        try:
+            return self._infos[object_id]
+        except KeyError:
+            raise NotFound(f"object_id {object_id!r} is not in the catalog (known: {', '.join(self.ids()[:20])})") from None
+
+    def __contains__(self, object_id: str) -> bool:
+        return object_id in self._infos
+
+    # -------------------------------------------------------------- meshes
+
+    def get(self, object_id: str) -> ObjectModel:
+        info = self.info(object_id)
+        with self._lock:
+            model = self._cache.get(object_id)
+            if model is not None:
+                self._cache.move_to_end(object_id)
+                self.hits += 1
+                return model
+        with self._load_locks[object_id]:  # one loader per object; others wait for it
+            with self._lock:
+                model = self._cache.get(object_id)
+                if model is not None:
+                    self.hits += 1
+                    return model
+                self.misses += 1
+            model = self._load(info)
+            with self._lock:
+                self._cache[object_id] = model
+                self._cache_bytes += model.nbytes
+                while self._cache_bytes > self.max_cache_bytes and len(self._cache) > 1:
+                    _, evicted = self._cache.popitem(last=False)
+                    self._cache_bytes -= evicted.nbytes
+        return model
+
+    @property
+    def cached_bytes(self) -> int:
+        with self._lock:
+            return self._cache_bytes
+
+    def _load(self, info: ObjectInfo) -> ObjectModel:
+        import trimesh  # noqa: PLC0415
+
+        try:
+            mesh = trimesh.load(info.mesh_path, force="mesh", process=False)
+        except Exception as exc:  # trimesh raises many types for broken files
+            raise ModelError(f"mesh file {info.mesh_path.name} could not be read: {exc}") from exc
+        if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+            raise ModelError(f"mesh file {info.mesh_path.name} holds no triangles")
+        if not np.isfinite(mesh.vertices).all():
+            raise ModelError(f"mesh file {info.mesh_path.name} has non-finite vertices")
+        mesh.apply_scale(MM_TO_M)
+        points, _ = trimesh.sample.sample_surface(mesh, self.num_points, seed=int(info.object_id))
+        lo, hi = mesh.bounds
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        symmetries = tuple(symmetry_transforms(info.symmetries_discrete, info.symmetries_continuous, info.diameter))
+        nbytes = int(mesh.vertices.nbytes + mesh.faces.nbytes + points.nbytes) * 3  # + render copies
+        return ObjectModel(info=info, mesh=mesh, points=np.asarray(points, dtype=np.float64), bbox_corners=corners,
+                           symmetries=symmetries, nbytes=nbytes)
