@@ -46,4 +46,4 @@ def sequence_loss(out: RefinementOutput, batch: dict[str, torch.Tensor], gamma: 
             l_flow = ((flow_inter.float() - flow_gt).abs() * 8.0 * cm).sum() / (2 * cm.sum()).clamp(min=1)
             total = total + gamma ** (n - j) * (l_pose + flow_weight * l_flow)
             last_pose, last_flow = l_pose, l_flow
-    return total, {"loss": float(total), "pose": float(last_pose), "flow_px": float(last_flow)}
+    return total, {"loss": float(total.detach()), "pose": float(last_pose.detach()), "flow_px": float(last_flow.detach())}

@@ -58,9 +58,14 @@ def project_points(K: np.ndarray, points_cam: np.ndarray) -> np.ndarray:
 
 
 def rotation_angle_deg(rot_a: np.ndarray, rot_b: np.ndarray) -> float:
-    """Geodesic angle between two rotations, in degrees."""
-    cos = (np.trace(rot_a.T @ rot_b) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+    """Geodesic angle between two rotations, in degrees.
+
+    atan2 of the sine (from the skew part) and cosine (from the trace) stays accurate for
+    tiny angles, where arccos of the trace alone loses ~sqrt(eps) to rounding."""
+    rel = rot_a.T @ rot_b
+    sin = np.linalg.norm([rel[2, 1] - rel[1, 2], rel[0, 2] - rel[2, 0], rel[1, 0] - rel[0, 1]]) / 2.0
+    cos = (np.trace(rel) - 1.0) / 2.0
+    return float(np.degrees(np.arctan2(sin, cos)))
 
 
 def euler_to_matrix(angles_rad: np.ndarray) -> np.ndarray:

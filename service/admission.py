@@ -1,0 +1,65 @@
+"""Bounded admission: at most ``workers`` requests compute at once and at most ``queue_size``
+wait.  A request beyond that is refused at once (Overloaded -> RESOURCE_EXHAUSTED) instead of
+queueing forever; a waiting request gives up when its deadline passes."""
+
+from __future__ import annotations
+
+import threading
+import time
+from contextlib import contextmanager
+from typing import Iterator
+
+from service.errors import DeadlineExceeded, Overloaded, ShuttingDown
+
+
+class AdmissionController:
+    def __init__(self, workers: int, queue_size: int) -> None:
+        self.workers, self.queue_size = workers, queue_size
+        self._slots = threading.Semaphore(workers)
+        self._lock = threading.Lock()
+        self._cv = threading.Condition(self._lock)
+        self.active = 0
+        self.waiting = 0
+        self.closed = False
+
+    @contextmanager
+    def admit(self, timeout_s: float | None) -> Iterator[float]:
+        """Hold a worker slot for the body; yields the seconds spent waiting for it."""
+        with self._lock:
+            if self.closed:
+                raise ShuttingDown("the server is shutting down")
+            if self.active + self.waiting >= self.workers + self.queue_size:
+                raise Overloaded(f"server is at capacity ({self.workers} running, {self.queue_size} queued); retry later")
+            self.waiting += 1
+        t0 = time.perf_counter()
+        try:
+            acquired = self._slots.acquire(timeout=timeout_s if timeout_s is None or timeout_s > 0 else 0)
+        finally:
+            with self._lock:
+                self.waiting -= 1
+        if not acquired:
+            raise DeadlineExceeded("deadline passed while queued for a worker")
+        with self._lock:
+            self.active += 1
+        try:
+            yield time.perf_counter() - t0
+        finally:
+            with self._lock:
+                self.active -= 1
+                self._cv.notify_all()
+            self._slots.release()
+
+    def close(self) -> None:
+        """Refuse new work from now on (admitted requests still finish)."""
+        with self._lock:
+            self.closed = True
+
+    def wait_idle(self, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        with self._lock:
+            while self.active + self.waiting > 0:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return False
+                self._cv.wait(remaining)
+        return True

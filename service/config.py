@@ -1,0 +1,83 @@
+"""Server configuration: one dataclass, filled from defaults < environment < command line.
+
+Every field ``foo_bar`` is settable as ``GMFLOW_FOO_BAR`` and ``--foo-bar``.  The defaults run
+the shipped model on the demo objects.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+
+
+def _default_path(env_name: str, relative: str) -> str:
+    """The shipped model / demo objects: next to the package in a checkout, or under
+    ``GMFLOW_HOME`` (the container sets it)."""
+    home = Path(os.environ.get("GMFLOW_HOME", REPO_ROOT))
+    return str(home / relative)
+
+
+@dataclass
+class ServerConfig:
+    host: str = "0.0.0.0"
+    port: int = 50051  # 0 = pick a free port (tests)
+    model: str = field(default_factory=lambda: _default_path("GMFLOW_MODEL", "models/gmflow-small"))
+    objects: str = field(default_factory=lambda: _default_path("GMFLOW_OBJECTS", "objects/demo"))
+    metrics_port: int = 9090  # Prometheus /metrics; -1 = off, 0 = pick a free port
+    workers: int = 2  # requests computed concurrently (one renderer + ORT run each)
+    queue_size: int = 8  # admitted requests waiting for a worker; beyond: RESOURCE_EXHAUSTED
+    default_iterations: int = 0  # 0 = the model manifest's default
+    max_iterations: int = 16
+    max_message_mb: int = 16  # gRPC receive limit; bigger messages are refused before decoding
+    max_image_pixels: int = 4096 * 4096
+    max_objects_per_request: int = 16
+    ort_threads: int = 2  # onnxruntime intra-op threads
+    ort_providers: str = "CPUExecutionProvider"  # comma-separated, in priority order
+    mesh_cache_mb: int = 512
+    grace_s: float = 10.0  # SIGTERM: in-flight calls get this long to finish
+    log_level: str = "INFO"
+    log_json: bool = False
+    tls_cert: str = ""  # PEM; with tls_key, the server speaks TLS
+    tls_key: str = ""
+    tls_client_ca: str = ""  # PEM; when set, clients must present a certificate it signed (mTLS)
+    warmup: bool = True
+
+    @property
+    def providers(self) -> list[str]:
+        return [p.strip() for p in self.ort_providers.split(",") if p.strip()]
+
+
+def _parse_bool(s: str) -> bool:
+    if s.lower() in ("1", "true", "yes", "on"):
+        return True
+    if s.lower() in ("0", "false", "no", "off", ""):
+        return False
+    raise argparse.ArgumentTypeError(f"not a boolean: {s!r}")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    defaults = ServerConfig()
+    for f in fields(ServerConfig):
+        default = getattr(defaults, f.name)
+        kind = _parse_bool if isinstance(default, bool) else type(default)
+        env = "GMFLOW_" + f.name.upper()
+        parser.add_argument("--" + f.name.replace("_", "-"), type=kind, default=None,
+                            help=f"(env {env}, default {default!r})")
+
+
+def config_from(args: argparse.Namespace | None = None, environ: dict[str, str] | None = None) -> ServerConfig:
+    environ = os.environ if environ is None else environ
+    cfg = ServerConfig()
+    for f in fields(ServerConfig):
+        default = getattr(cfg, f.name)
+        kind = _parse_bool if isinstance(default, bool) else type(default)
+        env = environ.get("GMFLOW_" + f.name.upper())
+        if env is not None:
+            setattr(cfg, f.name, kind(env))
+        if args is not None and getattr(args, f.name, None) is not None:
+            setattr(cfg, f.name, getattr(args, f.name))
+    return cfg

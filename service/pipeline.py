@@ -1,0 +1,178 @@
+"""The torch-free refinement pipeline (one request = one image, one or more objects).
+
+    decode (caller) -> crop around the projected initial pose -> render ONCE at P0 with K_crop
+    -> encoder.onnx -> for k in 1..N: step.onnx, P_k = update(P_{k-1}), next query flow =
+    pose_to_flow(P_k) in numpy -> refined pose (camera frame), trace, timings, score.
+
+Cropping only changes the intrinsics (``K_crop = A K``), so the poses the network updates are
+already in the original camera frame.  All objects of a request run as one batch.
+"""
+
+from __future__ import annotations
+
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Callable, Iterator, Sequence
+
+import numpy as np
+
+from service import geometry as geo
+from service.catalog import ObjectCatalog
+from service.errors import InvalidArgument
+from service.model import OnnxRefinerModel
+from service.rendering import FIXED_LIGHTING, RendererPool, SceneItem
+
+# Score = exp(-consistency / SCORE_SCALE_PX): consistency is the mean disagreement (crop pixels)
+# between the network's last intermediate flow and the flow induced by the refined pose.
+SCORE_SCALE_PX = 2.0
+
+
+@dataclass(frozen=True)
+class RefineTarget:
+    object_id: str
+    initial_pose: np.ndarray  # 4x4 object-to-camera
+
+
+@dataclass
+class RefinementResult:
+    object_id: str
+    pose: np.ndarray  # 4x4 object-to-camera, original camera frame
+    trace: list[np.ndarray]  # pose after each iteration (when asked)
+    score: float  # in [0, 1], see SCORE_SCALE_PX
+    flow_consistency_px: float
+
+
+@dataclass
+class StageTimes:
+    """Milliseconds per stage (the proto's StageTimings)."""
+
+    ms: dict[str, float] = field(default_factory=lambda: {k: 0.0 for k in STAGES})
+
+    @contextmanager
+    def stage(self, name: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.ms[name] += 1e3 * (time.perf_counter() - t0)
+
+
+STAGES = ("queue", "decode", "crop", "render", "encode", "step", "project", "score")
+
+
+@dataclass
+class PreparedObject:
+    """Everything the loop needs for one object, computed once per request."""
+
+    target: RefineTarget
+    K_crop: np.ndarray
+    target_crop: np.ndarray  # (S, S, 3) uint8
+    render_rgb: np.ndarray  # (S, S, 3) uint8
+    render_geometry: np.ndarray  # (2, S, S)
+    points_obj: np.ndarray  # (S, S, 3) object-frame points of the render
+    mask: np.ndarray  # (S, S) bool
+
+
+class RefinementPipeline:
+    def __init__(self, model: OnnxRefinerModel, catalog: ObjectCatalog, renderers: RendererPool) -> None:
+        self.model = model
+        self.catalog = catalog
+        self.renderers = renderers
+        self.size = model.spec.input_size
+
+    def prepare(self, image: np.ndarray, K: np.ndarray, target: RefineTarget, times: StageTimes,
+                field_prefix: str = "initial_pose") -> PreparedObject:
+        obj = self.catalog.get(target.object_id)
+        pose0 = target.initial_pose
+        with times.stage("crop"):
+            h, w = image.shape[:2]
+            corners_cam = geo.transform_points(pose0, obj.bbox_corners)
+            if (corners_cam[:, 2] <= 1e-3).all():
+                raise InvalidArgument(field_prefix, "the object lies behind the camera")
+            uv = geo.project_points(K, corners_cam[corners_cam[:, 2] > 1e-3])
+            if uv[:, 0].max() < -0.5 or uv[:, 1].max() < -0.5 or uv[:, 0].min() > w - 0.5 or uv[:, 1].min() > h - 0.5:
+                raise InvalidArgument(field_prefix, f"the object projects wholly outside the {w}x{h} image")
+            crop = geo.compute_crop(K, pose0, obj.points, self.size, scale=self.model.spec.crop_scale)
+            target_crop = geo.warp_to_crop(image, crop)
+        with times.stage("render"):
+            rendered = self.renderers.get().render([SceneItem(target.object_id, obj.mesh, pose0)], crop.K_crop,
+                                                   self.size, self.size, lighting=FIXED_LIGHTING)
+        with times.stage("project"):
+            mask = rendered.depth > 0
+            if mask.sum() < 4:
+                raise InvalidArgument(field_prefix, "the object is (almost) invisible at this pose: nothing to refine")
+            geometry = geo.source_geometry(rendered.depth, crop.K_crop, float(pose0[2, 3]))
+            points = geo.backproject_depth(rendered.depth, crop.K_crop, pose0)
+        return PreparedObject(target, crop.K_crop, target_crop, rendered.rgb, geometry, points, mask)
+
+    def refine(
+        self,
+        image: np.ndarray,
+        K: np.ndarray,
+        targets: Sequence[RefineTarget],
+        iterations: int,
+        return_trace: bool = False,
+        check: Callable[[], None] = lambda: None,
+        times: StageTimes | None = None,
+        field_prefixes: Sequence[str] | None = None,
+    ) -> tuple[list[RefinementResult], StageTimes, int]:
+        """Refine every target in ``image`` (H, W, 3 uint8) with intrinsics ``K``.
+
+        ``check`` is called between stages and steps and raises (deadline passed, client
+        gone) to stop the work.  Returns results in the order of ``targets``, the stage
+        times and the number of iterations run.
+        """
+        times = times or StageTimes()
+        prefixes = field_prefixes or ["initial_pose"] * len(targets)
+        prepared = [self.prepare(image, K, t, times, p) for t, p in zip(targets, prefixes)]
+        check()
+        with times.stage("encode"):
+            to_nchw = lambda key: np.stack([getattr(p, key) for p in prepared]).transpose(0, 3, 1, 2).astype(np.float32)
+            state = self.model.encode(to_nchw("target_crop"), to_nchw("render_rgb"),
+                                      np.stack([p.render_geometry for p in prepared]).astype(np.float32))
+        b = len(prepared)
+        hc = self.size // self.model.spec.flow_stride
+        flow = np.zeros((b, 2, hc, hc), dtype=np.float32)
+        poses = [p.target.initial_pose.copy() for p in prepared]
+        traces: list[list[np.ndarray]] = [[] for _ in prepared]
+        flow_inter = flow
+        for _ in range(iterations):
+            check()
+            with times.stage("step"):
+                out = self.model.run_step(state, flow)
+            state["hidden"] = out["hidden_out"]
+            flow_inter = out["flow_inter"]
+            with times.stage("project"):
+                next_flow = np.empty_like(flow)
+                for i, p in enumerate(prepared):
+                    poses[i] = geo.apply_pose_update(poses[i], out["rot6d"][i], out["trans_update"][i], p.K_crop)
+                    if return_trace:
+                        traces[i].append(poses[i].copy())
+                    if self.model.spec.shape_constraint:
+                        dense = geo.pose_to_flow(p.points_obj, p.mask, p.K_crop, poses[i])
+                        coarse, _ = geo.downsample_flow(dense, p.mask, self.model.spec.flow_stride)
+                        next_flow[i] = coarse.transpose(2, 0, 1)
+                    else:
+                        next_flow[i] = flow_inter[i]
+                flow = next_flow
+        with times.stage("score"):
+            results = []
+            for i, p in enumerate(prepared):
+                consistency = self._flow_consistency(p, poses[i], flow_inter[i]) if iterations else float("nan")
+                score = float(np.exp(-consistency / SCORE_SCALE_PX)) if np.isfinite(consistency) else 0.0
+                results.append(RefinementResult(p.target.object_id, poses[i], traces[i], score, consistency))
+        return results, times, iterations
+
+    def _flow_consistency(self, p: PreparedObject, pose: np.ndarray, flow_inter: np.ndarray) -> float:
+        """Mean |f_inter - f(P_N)| over the render's coarse cells, in crop pixels.
+
+        The network's intermediate flow is its own estimate of where each render pixel is in
+        the target; the refined pose's induced flow is where the rigid object puts it.  When
+        the refinement converged on the object they agree; when it failed (wrong object,
+        heavy clutter, lost track) they do not."""
+        stride = self.model.spec.flow_stride
+        dense = geo.pose_to_flow(p.points_obj, p.mask, p.K_crop, pose)
+        coarse, cmask = geo.downsample_flow(dense, p.mask, stride)
+        diff = np.linalg.norm(flow_inter.transpose(1, 2, 0) - coarse, axis=-1) * stride
+        return float(diff[cmask].mean()) if cmask.any() else float("inf")

@@ -1,0 +1,173 @@
+"""gRPC server assembly.  ``create_server(config)`` builds and starts everything and returns
+a handle; ``main()`` adds signal handling.  The model loads in the background: health says
+NOT_SERVING (and RPCs UNAVAILABLE) until it is loaded and warmed up."""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+from concurrent import futures
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import grpc
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
+
+from gmflow.v1 import refiner_pb2, refiner_pb2_grpc
+from service import logs
+from service.admission import AdmissionController
+from service.catalog import ObjectCatalog
+from service.config import ServerConfig
+from service.interceptor import ErrorMappingInterceptor
+from service.model import OnnxRefinerModel
+from service.pipeline import RefinementPipeline
+from service.rendering import RendererPool
+from service.servicer import Limits, PoseRefinerServicer
+from service.telemetry import Telemetry
+
+log = logging.getLogger(__name__)
+
+SERVICE_NAME = refiner_pb2.DESCRIPTOR.services_by_name["PoseRefiner"].full_name
+EXTRA_THREADS = 8  # beyond workers + queue: health checks, ListObjects, reflection stay answerable
+
+
+@dataclass
+class ServerHandle:
+    server: grpc.Server
+    port: int
+    config: ServerConfig
+    servicer: PoseRefinerServicer
+    health: health.HealthServicer
+    admission: AdmissionController
+    telemetry: Telemetry
+    metrics_port: int | None = None
+    ready: threading.Event = field(default_factory=threading.Event)
+    failed: list[BaseException] = field(default_factory=list)
+    renderers: RendererPool | None = None
+    _metrics_server: object | None = None
+
+    def wait_ready(self, timeout: float | None = None) -> bool:
+        return self.ready.wait(timeout)
+
+    def stop(self, grace_s: float | None = None) -> None:
+        """Graceful: NOT_SERVING, refuse new work, let in-flight calls finish within grace."""
+        grace = self.config.grace_s if grace_s is None else grace_s
+        self.health.enter_graceful_shutdown()
+        self.admission.close()
+        self.server.stop(grace).wait(grace + 1)
+        if self._metrics_server is not None:
+            self._metrics_server.shutdown()
+        if self.renderers is not None:
+            self.renderers.close()
+
+
+def _credentials(cfg: ServerConfig) -> grpc.ServerCredentials | None:
+    if not cfg.tls_cert and not cfg.tls_key:
+        return None
+    if not (cfg.tls_cert and cfg.tls_key):
+        raise ValueError("TLS needs both --tls-cert and --tls-key")
+    key, cert = Path(cfg.tls_key).read_bytes(), Path(cfg.tls_cert).read_bytes()
+    ca = Path(cfg.tls_client_ca).read_bytes() if cfg.tls_client_ca else None
+    return grpc.ssl_server_credentials([(key, cert)], root_certificates=ca, require_client_auth=ca is not None)
+
+
+def _load(handle: ServerHandle) -> None:
+    cfg = handle.config
+    try:
+        model = OnnxRefinerModel(cfg.model, cfg.ort_threads, cfg.providers)
+        catalog = ObjectCatalog(cfg.objects, max_cache_bytes=cfg.mesh_cache_mb * 2**20)
+        renderers = RendererPool(model.spec.input_size, model.spec.input_size)
+        handle.renderers = renderers
+        if handle.servicer.limits.default_iterations == 0:
+            handle.servicer.limits.default_iterations = model.spec.default_iterations
+        pipeline = RefinementPipeline(model, catalog, renderers)
+        if cfg.warmup:
+            model.warmup((1, 2))
+            for object_id in catalog.ids()[:64]:
+                catalog.get(object_id)  # fail fast on broken meshes, warm the cache
+        handle.servicer.attach(pipeline, catalog)
+        handle.health.set("", health_pb2.HealthCheckResponse.SERVING)
+        handle.health.set(SERVICE_NAME, health_pb2.HealthCheckResponse.SERVING)
+        log.info("ready: model %s, %d objects, %d workers, queue %d", model.spec.name, len(catalog.ids()),
+                 cfg.workers, cfg.queue_size)
+        handle.ready.set()
+    except BaseException as exc:  # noqa: BLE001 - reported through health and the log
+        handle.failed.append(exc)
+        log.exception("model loading failed; health stays NOT_SERVING")
+
+
+def create_server(cfg: ServerConfig, load_in_background: bool = True) -> ServerHandle:
+    telemetry = Telemetry()
+    admission = AdmissionController(cfg.workers, cfg.queue_size)
+    limits = Limits(cfg.default_iterations, cfg.max_iterations, cfg.max_image_pixels, cfg.max_objects_per_request)
+    servicer = PoseRefinerServicer(limits, admission, telemetry)
+    capacity = cfg.workers + cfg.queue_size
+    max_bytes = cfg.max_message_mb * 2**20
+    server = grpc.server(
+        futures.ThreadPoolExecutor(max_workers=capacity + EXTRA_THREADS, thread_name_prefix="rpc"),
+        interceptors=[ErrorMappingInterceptor(telemetry)],
+        options=[("grpc.max_receive_message_length", max_bytes), ("grpc.max_send_message_length", max_bytes),
+                 ("grpc.so_reuseport", 1)],
+        maximum_concurrent_rpcs=capacity + EXTRA_THREADS,  # hard backstop behind the admission queue
+    )
+    refiner_pb2_grpc.add_PoseRefinerServicer_to_server(servicer, server)
+    health_servicer = health.HealthServicer(experimental_non_blocking=True)
+    health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
+    for name in ("", SERVICE_NAME):
+        health_servicer.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
+    reflection.enable_server_reflection(
+        (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME), server)
+    address = f"{cfg.host}:{cfg.port}"
+    creds = _credentials(cfg)
+    port = server.add_secure_port(address, creds) if creds else server.add_insecure_port(address)
+    if port == 0:
+        raise OSError(f"could not bind {address}")
+    handle = ServerHandle(server=server, port=port, config=cfg, servicer=servicer, health=health_servicer,
+                          admission=admission, telemetry=telemetry)
+    telemetry.attach_live(lambda: {
+        "in_flight": admission.active, "queued": admission.waiting, "ready": float(handle.ready.is_set()),
+        "cache_bytes": servicer.catalog.cached_bytes if servicer.catalog else 0,
+        "cache_hits": servicer.catalog.hits if servicer.catalog else 0,
+        "cache_misses": servicer.catalog.misses if servicer.catalog else 0,
+        "renderers": handle.renderers.count if handle.renderers else 0,
+    })
+    if cfg.metrics_port >= 0:
+        from prometheus_client import start_http_server  # noqa: PLC0415
+
+        metrics_server, _ = start_http_server(cfg.metrics_port, addr=cfg.host, registry=telemetry.registry)
+        handle._metrics_server = metrics_server
+        handle.metrics_port = metrics_server.server_port
+    server.start()
+    log.info("listening on %s (port %d, %s), metrics on %s", address, port, "TLS" if creds else "plaintext",
+             handle.metrics_port)
+    if load_in_background:
+        threading.Thread(target=_load, args=(handle,), name="model-loader", daemon=True).start()
+    else:
+        _load(handle)
+    return handle
+
+
+def serve(cfg: ServerConfig, port_file: str = "") -> int:
+    """Run until SIGTERM/SIGINT, then drain gracefully.  Returns the exit code."""
+    logs.configure(cfg.log_level, cfg.log_json)
+    handle = create_server(cfg)
+    if port_file:
+        Path(port_file).write_text(f"{handle.port} {handle.metrics_port or 0}\n")
+    stop = threading.Event()
+
+    def on_signal(signum, _frame):
+        log.info("signal %s: draining (grace %.1f s)", signal.Signals(signum).name, cfg.grace_s)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    while not stop.wait(0.5):
+        if handle.failed:
+            log.error("exiting: the model could not be loaded")
+            handle.stop(0)
+            return 2
+    handle.stop()
+    log.info("stopped")
+    return 0

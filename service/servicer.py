@@ -1,0 +1,185 @@
+"""The gRPC servicer: proto <-> domain conversion around the pipeline, nothing more.
+
+Errors are raised as domain exceptions and mapped to status codes by
+:class:`service.interceptor.ErrorMappingInterceptor`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable, Iterator
+
+import grpc
+import numpy as np
+
+from gmflow.v1 import refiner_pb2 as pb
+from gmflow.v1 import refiner_pb2_grpc as pb_grpc
+from service import __version__, convert
+from service.admission import AdmissionController
+from service.catalog import ObjectCatalog
+from service.errors import Cancelled, DeadlineExceeded, InvalidArgument, ShuttingDown
+from service.pipeline import RefinementPipeline, RefineTarget, StageTimes
+from service.telemetry import Telemetry
+
+
+@dataclass
+class Limits:
+    default_iterations: int
+    max_iterations: int
+    max_image_pixels: int
+    max_objects_per_request: int
+
+
+class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
+    def __init__(self, limits: Limits, admission: AdmissionController, telemetry: Telemetry) -> None:
+        self.limits = limits
+        self.admission = admission
+        self.telemetry = telemetry
+        self.pipeline: RefinementPipeline | None = None  # set once the model is loaded
+        self.catalog: ObjectCatalog | None = None
+        self.model_name = ""
+        self.model_sha = ""
+        self.input_size = 0
+
+    def attach(self, pipeline: RefinementPipeline, catalog: ObjectCatalog) -> None:
+        self.pipeline, self.catalog = pipeline, catalog
+        self.model_name = pipeline.model.spec.name
+        self.model_sha = pipeline.model.spec.sha256
+        self.input_size = pipeline.model.spec.input_size
+
+    # ------------------------------------------------------------ helpers
+
+    def _ready(self) -> tuple[RefinementPipeline, ObjectCatalog]:
+        if self.pipeline is None or self.catalog is None:
+            raise ShuttingDown("the model is still loading; retry shortly")
+        return self.pipeline, self.catalog
+
+    @staticmethod
+    def _checker(context: grpc.ServicerContext) -> Callable[[], None]:
+        def check() -> None:
+            if not context.is_active():
+                raise Cancelled("the client cancelled the call")
+            remaining = context.time_remaining()
+            if remaining is not None and remaining <= 0:
+                raise DeadlineExceeded("deadline exceeded during refinement")
+        return check
+
+    def _iterations(self, requested: int) -> int:
+        return convert.iterations_from(requested, self.limits.default_iterations, self.limits.max_iterations)
+
+    def _check_object(self, catalog: ObjectCatalog, object_id: str, field: str) -> str:
+        convert.object_id_from(object_id, field)
+        catalog.info(object_id)  # NotFound early, before taking a worker
+        return object_id
+
+    def _run(self, context, decode: Callable[[], tuple[np.ndarray, np.ndarray]], targets: list[RefineTarget],
+             iterations: int, return_trace: bool, prefixes: list[str]):
+        pipeline, _ = self._ready()
+        t0 = time.perf_counter()
+        check = self._checker(context)
+        with self.admission.admit(context.time_remaining()) as waited:
+            times = StageTimes()
+            times.ms["queue"] = waited * 1e3
+            check()
+            with times.stage("decode"):
+                image, K = decode()
+            results, times, n = pipeline.refine(image, K, targets, iterations, return_trace, check, times, prefixes)
+        self.telemetry.observe_stages(times)
+        self.telemetry.refined.inc(len(results))
+        self.telemetry.iterations.inc(n * len(results))
+        for r in results:
+            self.telemetry.score.observe(r.score)
+        return results, convert.timings_to_proto(times, 1e3 * (time.perf_counter() - t0)), n
+
+    def _decoder(self, image_msg: pb.Image, camera_msg: pb.CameraIntrinsics):
+        def decode():
+            image = convert.image_from_proto(image_msg, self.limits.max_image_pixels)
+            return image, convert.camera_from_proto(camera_msg, image.shape)
+        return decode
+
+    # ------------------------------------------------------------ RPCs
+
+    def RefinePose(self, request: pb.RefinePoseRequest, context) -> pb.RefinePoseResponse:
+        _, catalog = self._ready()
+        self._check_object(catalog, request.object_id, "object_id")
+        if not request.HasField("initial_pose"):
+            raise InvalidArgument("initial_pose", "is required")
+        target = convert.target_from(request.object_id, request.initial_pose, "object_id", "initial_pose")
+        iterations = self._iterations(request.iterations)
+        results, timings, n = self._run(context, self._decoder(request.image, request.camera), [target], iterations,
+                                        request.return_trace, ["initial_pose"])
+        r = results[0]
+        from service.logs import request_id  # noqa: PLC0415
+
+        return pb.RefinePoseResponse(pose=convert.pose_to_proto(r.pose), trace=[convert.pose_to_proto(p) for p in r.trace],
+                                     timings=timings, score=r.score, iterations_run=n, request_id=request_id.get(),
+                                     model=self.model_name)
+
+    def RefinePoses(self, request: pb.RefinePosesRequest, context) -> pb.RefinePosesResponse:
+        _, catalog = self._ready()
+        if not request.objects:
+            raise InvalidArgument("objects", "is empty: list at least one {object_id, initial_pose}")
+        if len(request.objects) > self.limits.max_objects_per_request:
+            raise InvalidArgument("objects", f"{len(request.objects)} objects exceed the limit of {self.limits.max_objects_per_request}")
+        targets, prefixes = [], []
+        for i, obj in enumerate(request.objects):
+            self._check_object(catalog, obj.object_id, f"objects[{i}].object_id")
+            if not obj.HasField("initial_pose"):
+                raise InvalidArgument(f"objects[{i}].initial_pose", "is required")
+            targets.append(convert.target_from(obj.object_id, obj.initial_pose, f"objects[{i}].object_id", f"objects[{i}].initial_pose"))
+            prefixes.append(f"objects[{i}].initial_pose")
+        iterations = self._iterations(request.iterations)
+        results, timings, n = self._run(context, self._decoder(request.image, request.camera), targets, iterations,
+                                        request.return_trace, prefixes)
+        from service.logs import request_id  # noqa: PLC0415
+
+        return pb.RefinePosesResponse(results=[convert.result_to_object(r) for r in results], timings=timings,
+                                      iterations_run=n, request_id=request_id.get(), model=self.model_name)
+
+    def ListObjects(self, request: pb.ListObjectsRequest, context) -> pb.ListObjectsResponse:
+        _, catalog = self._ready()
+        out = []
+        for object_id in catalog.ids():
+            info = catalog.info(object_id)
+            obj = catalog.get(object_id)
+            out.append(pb.ObjectDescription(
+                object_id=object_id, name=info.name, diameter=info.diameter, symmetric=info.symmetric,
+                discrete_symmetries=len(info.symmetries_discrete), continuous_symmetries=len(info.symmetries_continuous),
+                vertex_count=obj.vertex_count, face_count=obj.face_count))
+        return pb.ListObjectsResponse(objects=out)
+
+    def GetServerInfo(self, request, context) -> pb.ServerInfo:
+        self._ready()
+        return pb.ServerInfo(model=self.model_name, model_sha256=self.model_sha, input_size=self.input_size,
+                             default_iterations=self.limits.default_iterations, max_iterations=self.limits.max_iterations,
+                             max_image_pixels=self.limits.max_image_pixels,
+                             max_objects_per_request=self.limits.max_objects_per_request, version=__version__)
+
+    def TrackPose(self, request_iterator: Iterator[pb.TrackPoseRequest], context) -> Iterator[pb.TrackPoseResponse]:
+        """State per stream: object, camera message, iterations and the last pose."""
+        _, catalog = self._ready()
+        state: dict | None = None
+        for index, msg in enumerate(request_iterator):
+            kind = msg.WhichOneof("message")
+            if kind == "start":
+                start = msg.start
+                self._check_object(catalog, start.object_id, "start.object_id")
+                if not start.HasField("initial_pose"):
+                    raise InvalidArgument("start.initial_pose", "is required")
+                state = {"object_id": start.object_id, "camera": start.camera,
+                         "pose": convert.pose_from_proto(start.initial_pose, "start.initial_pose"),
+                         "iterations": self._iterations(start.iterations)}
+                continue
+            if kind != "frame":
+                raise InvalidArgument(f"message[{index}]", "is empty: send a start or a frame")
+            if state is None:
+                raise InvalidArgument(f"message[{index}]", "the first message of a TrackPose stream must be a start")
+            frame = msg.frame
+            pose0 = convert.pose_from_proto(frame.reset_pose, "frame.reset_pose") if frame.HasField("reset_pose") else state["pose"]
+            results, timings, n = self._run(context, self._decoder(frame.image, state["camera"]),
+                                            [RefineTarget(state["object_id"], pose0)], state["iterations"], False,
+                                            ["frame.reset_pose" if frame.HasField("reset_pose") else "tracked pose"])
+            state["pose"] = results[0].pose
+            yield pb.TrackPoseResponse(frame_id=frame.frame_id, pose=convert.pose_to_proto(results[0].pose),
+                                       score=results[0].score, timings=timings, iterations_run=n)
