@@ -72,6 +72,17 @@ def model_from_checkpoint(path: str | Path) -> tuple[GMFlow, dict]:
     return model, ckpt
 
 
+def save_untrained_checkpoint(path: str | Path, variant: str = "gmflow-tiny", seed: int = 0) -> Path:
+    """A freshly initialised model in the checkpoint format (export and parity smoke tests)."""
+    torch.manual_seed(seed)
+    tc = TrainConfig(variant=variant, steps=0)
+    model = build_model(model_config(tc))
+    path = Path(path)
+    torch.save({"model": model.state_dict(), "step": 0, "model_config": model.cfg.to_dict(),
+                "train_config": asdict(tc)}, path)
+    return path
+
+
 def make_scheduler(opt: torch.optim.Optimizer, tc: TrainConfig) -> torch.optim.lr_scheduler.OneCycleLR:
     return torch.optim.lr_scheduler.OneCycleLR(
         opt, max_lr=tc.lr, total_steps=tc.steps + 10, pct_start=tc.pct_warmup,
@@ -125,7 +136,11 @@ def train(tc: TrainConfig) -> Path:
         ckpt = load_checkpoint(last)
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
-        sched.load_state_dict(ckpt["scheduler"])
+        if ckpt.get("train_config", {}).get("steps") == tc.steps:
+            sched.load_state_dict(ckpt["scheduler"])
+        else:  # resumed with a longer/shorter schedule: replay the new one up to this step
+            for _ in range(int(ckpt["step"])):
+                sched.step()
         step = int(ckpt["step"])
         print(f"resumed from {last} at step {step}")
     train_model = torch.nn.parallel.DistributedDataParallel(model) if distributed else model

@@ -87,25 +87,43 @@ class ObjectCatalog:
 
     def _parse_info(self, object_id: str, entry: dict, info_path: Path) -> ObjectInfo:
         where = f"{info_path.name} entry {object_id!r}"
-        if not object_id.isdigit():
+        if not (object_id.isascii() and object_id.isdigit()):  # str.isdigit alone accepts "²"
             raise ModelError(f"{where}: object ids must be non-negative integers (BOP)")
         if not isinstance(entry, dict) or "diameter" not in entry:
             raise ModelError(f"{where}: missing 'diameter'")
-        diameter = float(entry["diameter"]) * MM_TO_M
+        try:
+            diameter = float(entry["diameter"]) * MM_TO_M
+        except (TypeError, ValueError):
+            raise ModelError(f"{where}: 'diameter' must be a number (mm)") from None
         if not np.isfinite(diameter) or diameter <= 0:
             raise ModelError(f"{where}: 'diameter' must be positive")
+        try:
+            discrete, continuous = self._parse_symmetries(entry)
+        except (TypeError, ValueError, KeyError, AttributeError) as exc:
+            raise ModelError(f"{where}: malformed symmetries ({exc!r}); expected flattened 4x4 "
+                             "'symmetries_discrete' and 'symmetries_continuous' with 'axis' and 'offset'") from None
+        return ObjectInfo(object_id=object_id, name=str(entry.get("name", f"obj_{int(object_id):06d}")), diameter=diameter,
+                          symmetries_discrete=tuple(discrete), symmetries_continuous=continuous,
+                          mesh_path=self._mesh_path(object_id, where))
+
+    @staticmethod
+    def _parse_symmetries(entry: dict) -> tuple[list[np.ndarray], tuple[dict, ...]]:
+        """BOP symmetries in metres: discrete 4x4 transforms and continuous axis/offset dicts."""
         discrete = []
         for sym in entry.get("symmetries_discrete", []):
             m = np.asarray(sym, dtype=np.float64).reshape(4, 4).copy()
             m[:3, 3] *= MM_TO_M
             discrete.append(m)
-        continuous = tuple(
-            {"axis": np.asarray(s["axis"], dtype=np.float64), "offset": np.asarray(s.get("offset", (0, 0, 0)), dtype=np.float64) * MM_TO_M}
-            for s in entry.get("symmetries_continuous", [])
-        )
-        return ObjectInfo(object_id=object_id, name=str(entry.get("name", f"obj_{int(object_id):06d}")), diameter=diameter,
-                          symmetries_discrete=tuple(discrete), symmetries_continuous=continuous,
-                          mesh_path=self._mesh_path(object_id, where))
+        continuous = []
+        for sym in entry.get("symmetries_continuous", []):
+            axis = np.asarray(sym["axis"], dtype=np.float64).reshape(3)
+            offset = np.asarray(sym.get("offset", (0, 0, 0)), dtype=np.float64).reshape(3) * MM_TO_M
+            if not (np.isfinite(axis).all() and np.linalg.norm(axis) > 0 and np.isfinite(offset).all()):
+                raise ValueError("a continuous symmetry needs a finite, non-zero axis")
+            continuous.append({"axis": axis, "offset": offset})
+        if not all(np.isfinite(m).all() for m in discrete):
+            raise ValueError("discrete symmetries must be finite")
+        return discrete, tuple(continuous)
 
     def _mesh_path(self, object_id: str, where: str) -> Path:
         stem = f"obj_{int(object_id):06d}"

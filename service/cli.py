@@ -155,7 +155,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_lt(p)
     p.set_defaults(func=_cmd_loadtest)
 
-    p = sub.add_parser("bench", help="pipeline benchmark: ONNX vs PyTorch per stage, GFLOP/s")
+    p = sub.add_parser("bench", help="benchmarks: service (gRPC latency, throughput, stages, CPU/RSS) and "
+                                      "pipeline (ONNX Runtime vs PyTorch eager per stage, GFLOP/s)")
     from service.bench import add_arguments as add_bench  # noqa: PLC0415
 
     add_bench(p)
@@ -170,7 +171,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    # argparse's REMAINDER does not take leading flags (`gmflow export --checkpoint x`): hand
+    # unknown arguments to the delegated training-side commands, refuse them elsewhere.
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:
+        if not hasattr(args, "rest"):
+            parser.error(f"unrecognized arguments: {' '.join(unknown)}")
+        args.rest = unknown + list(args.rest)
     return int(args.func(args) or 0)
 
 

@@ -70,10 +70,19 @@ class ErrorMappingInterceptor(grpc.ServerInterceptor):
             finish(t0, code)
             context.abort(code, message)
 
+        # Requests are deserialised here rather than by gRPC: gRPC answers bytes that do not
+        # parse with INTERNAL ("Exception deserializing request!"), which is the client's
+        # fault, so it becomes INVALID_ARGUMENT (and is counted in the metrics).
+        deserialize = handler.request_deserializer or (lambda data: data)
+
         if handler.unary_unary:
             inner = handler.unary_unary
 
-            def unary_unary(request, context):
+            def unary_unary(data, context):
+                try:
+                    request = _parse(deserialize, data, "request")
+                except errors.InvalidArgument as exc:
+                    fail(exc, context, begin(None))
                 t0 = begin(request)
                 try:
                     response = inner(request, context)
@@ -86,11 +95,19 @@ class ErrorMappingInterceptor(grpc.ServerInterceptor):
                 finish(t0, grpc.StatusCode.OK)
                 return response
 
-            return grpc.unary_unary_rpc_method_handler(unary_unary, handler.request_deserializer, handler.response_serializer)
+            return grpc.unary_unary_rpc_method_handler(unary_unary, None, handler.response_serializer)
 
         def wrap_stream(inner, request_streaming: bool):
-            def stream(request_or_iterator, context):
-                t0 = begin(None if request_streaming else request_or_iterator)
+            def stream(data, context):
+                if request_streaming:
+                    t0 = begin(None)
+                    request_or_iterator = (_parse(deserialize, item, f"message[{i}]") for i, item in enumerate(data))
+                else:
+                    try:
+                        request_or_iterator = _parse(deserialize, data, "request")
+                    except errors.InvalidArgument as exc:
+                        fail(exc, context, begin(None))
+                    t0 = begin(request_or_iterator)
                 try:
                     yield from inner(request_or_iterator, context)
                 except errors.RefinerError as exc:
@@ -104,12 +121,20 @@ class ErrorMappingInterceptor(grpc.ServerInterceptor):
             return stream
 
         if handler.stream_stream:
-            return grpc.stream_stream_rpc_method_handler(wrap_stream(handler.stream_stream, True),
-                                                         handler.request_deserializer, handler.response_serializer)
+            return grpc.stream_stream_rpc_method_handler(wrap_stream(handler.stream_stream, True), None,
+                                                         handler.response_serializer)
         if handler.unary_stream:
-            return grpc.unary_stream_rpc_method_handler(wrap_stream(handler.unary_stream, False),
-                                                        handler.request_deserializer, handler.response_serializer)
+            return grpc.unary_stream_rpc_method_handler(wrap_stream(handler.unary_stream, False), None,
+                                                        handler.response_serializer)
         return handler  # stream-unary: none in this API
+
+
+def _parse(deserialize, data, field: str):
+    """One request message from its wire bytes; bytes that do not parse are the client's error."""
+    try:
+        return deserialize(data)
+    except Exception:  # noqa: BLE001 - protobuf raises DecodeError (and others on odd input)
+        raise errors.InvalidArgument(field, "is not a valid serialized protobuf message of this method") from None
 
 
 def _is_abort(exc: BaseException) -> bool:

@@ -83,16 +83,21 @@ def mspd(pose_est: np.ndarray, pose_gt: np.ndarray, points: np.ndarray, K: np.nd
 
 
 def vsd(depth_est: np.ndarray, depth_gt: np.ndarray, depth_test: np.ndarray, delta: float, taus: Sequence[float],
-        visib_gt: np.ndarray | None = None) -> list[float]:
+        visib_gt: np.ndarray | None = None, K: np.ndarray | None = None) -> list[float]:
     """Visible Surface Discrepancy for each tau (bop_toolkit's normalised-by-union form).
 
     ``depth_est``/``depth_gt``: renders of the object at the estimated / true pose (0 = none);
-    ``depth_test``: the test image's depth.  Visibility masks follow bop_toolkit:
-    visible where the render is in front of the scene or within ``delta`` of it.
+    ``depth_test``: the test image's depth.  Visibility masks follow bop_toolkit (bop19):
+    visible where the render is in front of the scene or within ``delta`` of it, or where the
+    scene has no depth; the estimate is also visible wherever it covers gt's visible region.
+    With ``K`` the three maps are converted to distances from the camera centre first, as
+    bop_toolkit does; without it they are compared as given.
     """
-    visib_est = _visibility(depth_test, depth_est, delta, visib_gt)
+    if K is not None:
+        depth_est, depth_gt, depth_test = (depth_to_distance(d, K) for d in (depth_est, depth_gt, depth_test))
     if visib_gt is None:
         visib_gt = _visibility(depth_test, depth_gt, delta, None)
+    visib_est = _visibility(depth_test, depth_est, delta, visib_gt)
     union = np.logical_or(visib_gt, visib_est)
     inter = np.logical_and(visib_gt, visib_est)
     union_count = union.sum()
@@ -100,6 +105,15 @@ def vsd(depth_est: np.ndarray, depth_gt: np.ndarray, depth_test: np.ndarray, del
         return [1.0 for _ in taus]
     diff = np.abs(depth_est[inter] - depth_gt[inter])
     return [float((union_count - (diff < tau).sum()) / union_count) for tau in taus]
+
+
+def depth_to_distance(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Depth along the optical axis (H, W) -> distance from the camera centre (0 stays 0)."""
+    h, w = depth.shape
+    v, u = np.mgrid[0:h, 0:w]
+    x = (u - K[0, 2]) / K[0, 0]
+    y = (v - K[1, 2]) / K[1, 1]
+    return depth * np.sqrt(x * x + y * y + 1.0)
 
 
 def _visibility(depth_test: np.ndarray, depth_model: np.ndarray, delta: float, visib_gt: np.ndarray | None) -> np.ndarray:

@@ -74,6 +74,20 @@ class PreparedObject:
     mask: np.ndarray  # (S, S) bool
 
 
+def prepare_rendered(target: RefineTarget, K_crop: np.ndarray, target_crop: np.ndarray, render_rgb: np.ndarray,
+                     render_depth: np.ndarray, field_prefix: str = "initial_pose") -> PreparedObject:
+    """The per-request geometry from a crop and its render at the initial pose (depth in metres,
+    0 off the object): the encoder's geometry input and the object-frame points that the
+    pose-to-flow projection moves each iteration."""
+    mask = render_depth > 0
+    if mask.sum() < 4:
+        raise InvalidArgument(field_prefix, "the object is (almost) invisible at this pose: nothing to refine")
+    pose0 = target.initial_pose
+    geometry = geo.source_geometry(render_depth, K_crop, float(pose0[2, 3]))
+    points = geo.backproject_depth(render_depth, K_crop, pose0)
+    return PreparedObject(target, K_crop, target_crop, render_rgb, geometry, points, mask)
+
+
 class RefinementPipeline:
     def __init__(self, model: OnnxRefinerModel, catalog: ObjectCatalog, renderers: RendererPool) -> None:
         self.model = model
@@ -99,12 +113,7 @@ class RefinementPipeline:
             rendered = self.renderers.get().render([SceneItem(target.object_id, obj.mesh, pose0)], crop.K_crop,
                                                    self.size, self.size, lighting=FIXED_LIGHTING)
         with times.stage("project"):
-            mask = rendered.depth > 0
-            if mask.sum() < 4:
-                raise InvalidArgument(field_prefix, "the object is (almost) invisible at this pose: nothing to refine")
-            geometry = geo.source_geometry(rendered.depth, crop.K_crop, float(pose0[2, 3]))
-            points = geo.backproject_depth(rendered.depth, crop.K_crop, pose0)
-        return PreparedObject(target, crop.K_crop, target_crop, rendered.rgb, geometry, points, mask)
+            return prepare_rendered(target, crop.K_crop, target_crop, rendered.rgb, rendered.depth, field_prefix)
 
     def refine(
         self,
@@ -126,6 +135,19 @@ class RefinementPipeline:
         times = times or StageTimes()
         prefixes = field_prefixes or ["initial_pose"] * len(targets)
         prepared = [self.prepare(image, K, t, times, p) for t, p in zip(targets, prefixes)]
+        return self.iterate(prepared, iterations, return_trace, check, times)
+
+    def iterate(
+        self,
+        prepared: Sequence[PreparedObject],
+        iterations: int,
+        return_trace: bool = False,
+        check: Callable[[], None] = lambda: None,
+        times: StageTimes | None = None,
+    ) -> tuple[list[RefinementResult], StageTimes, int]:
+        """The network loop on already-cropped, already-rendered objects (one batch):
+        encoder, then N x (step, pose update, pose-to-flow).  The evaluation runs this too."""
+        times = times or StageTimes()
         check()
         with times.stage("encode"):
             to_nchw = lambda key: np.stack([getattr(p, key) for p in prepared]).transpose(0, 3, 1, 2).astype(np.float32)
@@ -159,20 +181,25 @@ class RefinementPipeline:
         with times.stage("score"):
             results = []
             for i, p in enumerate(prepared):
-                consistency = self._flow_consistency(p, poses[i], flow_inter[i]) if iterations else float("nan")
-                score = float(np.exp(-consistency / SCORE_SCALE_PX)) if np.isfinite(consistency) else 0.0
+                consistency = (flow_consistency(p, poses[i], flow_inter[i], self.model.spec.flow_stride)
+                               if iterations else float("nan"))
+                score = score_from_consistency(consistency)
                 results.append(RefinementResult(p.target.object_id, poses[i], traces[i], score, consistency))
         return results, times, iterations
 
-    def _flow_consistency(self, p: PreparedObject, pose: np.ndarray, flow_inter: np.ndarray) -> float:
-        """Mean |f_inter - f(P_N)| over the render's coarse cells, in crop pixels.
 
-        The network's intermediate flow is its own estimate of where each render pixel is in
-        the target; the refined pose's induced flow is where the rigid object puts it.  When
-        the refinement converged on the object they agree; when it failed (wrong object,
-        heavy clutter, lost track) they do not."""
-        stride = self.model.spec.flow_stride
-        dense = geo.pose_to_flow(p.points_obj, p.mask, p.K_crop, pose)
-        coarse, cmask = geo.downsample_flow(dense, p.mask, stride)
-        diff = np.linalg.norm(flow_inter.transpose(1, 2, 0) - coarse, axis=-1) * stride
-        return float(diff[cmask].mean()) if cmask.any() else float("inf")
+def flow_consistency(p: PreparedObject, pose: np.ndarray, flow_inter: np.ndarray, stride: int) -> float:
+    """Mean |f_inter - f(P_N)| over the render's coarse cells, in crop pixels.
+
+    ``flow_inter`` (2, S/stride, S/stride) is the network's last intermediate flow, in coarse
+    cells: its own estimate of where each render pixel is in the target.  The refined pose's
+    induced flow is where the rigid object puts it.  When the refinement converged on the
+    object they agree; when it failed (wrong object, heavy clutter, lost track) they do not."""
+    dense = geo.pose_to_flow(p.points_obj, p.mask, p.K_crop, pose)
+    coarse, cmask = geo.downsample_flow(dense, p.mask, stride)
+    diff = np.linalg.norm(flow_inter.transpose(1, 2, 0) - coarse, axis=-1) * stride
+    return float(diff[cmask].mean()) if cmask.any() else float("inf")
+
+
+def score_from_consistency(consistency_px: float) -> float:
+    return float(np.exp(-consistency_px / SCORE_SCALE_PX)) if np.isfinite(consistency_px) else 0.0

@@ -132,20 +132,30 @@ class Renderer:
     def cached_meshes(self) -> int:
         return len(self._meshes)
 
-    def _node(self, item: SceneItem, instance: int) -> Any:
+    def _node(self, item: SceneItem, instance: int, in_use: set[Hashable]) -> Any:
         pr = self._pyrender
         if item.key in self._meshes:
             self._meshes.move_to_end(item.key)
         else:
             self._meshes[item.key] = pr.Mesh.from_trimesh(item.mesh, smooth=False)
-            while len(self._meshes) > self.max_meshes:
-                old_key, _ = self._meshes.popitem(last=False)
-                for node_key in [k for k in self._nodes if k[0] == old_key]:
-                    self._scene.remove_node(self._nodes.pop(node_key))
+            self._evict(keep=in_use)
         node_key = (item.key, instance)
         if node_key not in self._nodes:
             self._nodes[node_key] = self._scene.add(self._meshes[item.key], pose=np.eye(4))
         return self._nodes[node_key]
+
+    def _evict(self, keep: set[Hashable]) -> None:
+        """Drop least recently used meshes beyond ``max_meshes``, never one that the current
+        render draws (a request with more distinct meshes than the bound exceeds it until the
+        next render rather than silently losing objects)."""
+        for old_key in list(self._meshes):
+            if len(self._meshes) <= self.max_meshes:
+                break
+            if old_key in keep:
+                continue
+            del self._meshes[old_key]
+            for node_key in [k for k in self._nodes if k[0] == old_key]:
+                self._scene.remove_node(self._nodes.pop(node_key))
 
     def render(
         self,
@@ -167,10 +177,11 @@ class Renderer:
             self._renderer.viewport_height = max(height, self._renderer.viewport_height)
         counts: dict[Hashable, int] = {}
         visible = set()
+        in_use = {item.key for item in items}
         for item in items:
             instance = counts.get(item.key, 0)
             counts[item.key] = instance + 1
-            node = self._node(item, instance)
+            node = self._node(item, instance, in_use)
             self._scene.set_pose(node, _CV_TO_GL @ item.pose)
             visible.add(id(node))
         for node in self._nodes.values():

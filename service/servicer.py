@@ -58,11 +58,13 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
     @staticmethod
     def _checker(context: grpc.ServicerContext) -> Callable[[], None]:
         def check() -> None:
-            if not context.is_active():
-                raise Cancelled("the client cancelled the call")
+            # The deadline first: once it passes gRPC also marks the call inactive, and the
+            # call must be reported as DEADLINE_EXCEEDED, not CANCELLED.
             remaining = context.time_remaining()
             if remaining is not None and remaining <= 0:
                 raise DeadlineExceeded("deadline exceeded during refinement")
+            if not context.is_active():
+                raise Cancelled("the client cancelled the call")
         return check
 
     def _iterations(self, requested: int) -> int:

@@ -1,0 +1,40 @@
+# Two commands: `make run` (serve the shipped model on the demo objects) and `make test`.
+# Both create .venv on first use; nothing else needs installing by hand (see .ci/run for the
+# Debian GL libraries the renderer needs on a bare machine).
+
+PYTHON ?= python3.11
+VENV ?= .venv
+PY := $(VENV)/bin/python
+PIP := $(PY) -m pip --disable-pip-version-check -q
+
+.PHONY: run test test-fast venv venv-dev proto clean-venv
+
+# Runtime only (what the Docker image carries): no torch.
+$(VENV)/.runtime: pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PIP) install -e .
+	touch $@
+
+# Runtime + training/export (torch CPU wheel) + test tools.
+$(VENV)/.dev: pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PIP) install -e '.[train,dev]'
+	touch $(VENV)/.runtime $@
+
+venv: $(VENV)/.runtime
+venv-dev: $(VENV)/.dev
+
+run: $(VENV)/.runtime
+	$(VENV)/bin/gmflow serve $(ARGS)
+
+test: $(VENV)/.dev
+	$(PY) -m pytest -q $(ARGS)
+
+test-fast: $(VENV)/.dev
+	$(PY) -m pytest -q -m "not slow" $(ARGS)
+
+proto: $(VENV)/.dev
+	PYTHON=$(PY) scripts/gen_proto.sh
+
+clean-venv:
+	rm -rf $(VENV)

@@ -1,0 +1,347 @@
+"""``python -m model_export.evaluate`` / ``gmflow eval``: refine a benchmark and report recall.
+
+Runs a refiner over ``synth-v1`` (shards written by ``model_export.synth --split synth-v1``)
+and reports, for the initial poses and for the refined poses at N = 1, 2, 4, 8:
+
+- ADD recall at 0.05 d and 0.1 d, overall, by visible-fraction bin (>= 0.7, 0.4-0.7, < 0.4)
+  and averaged over objects (synth-v1's procedural objects have no symmetric appearance, so
+  ADD(-S) is ADD for all of them; BOP objects with symmetries would use ADD-S);
+- BOP's AR_MSSD and AR_MSPD (bop_toolkit thresholds), at the default N;
+- the score's AUROC for separating correct (ADD < 0.1 d) from wrong refinements;
+- the time per refinement.
+
+The refiners:
+
+- ``gmflow`` with ``--backend onnx`` (default): the service's own loop
+  (``service.pipeline.RefinementPipeline.iterate``) on the exported model folder, fed the
+  benchmark's crops and renders (the same crop and render the service computes, see
+  ``model_export.synth``), in batches;
+- ``gmflow`` with ``--backend torch``: the PyTorch model of a checkpoint;
+- ``classical``: OpenCV render-and-compare (DIS flow + PnP, ``model_export.classical``);
+- ``init``: the initial poses, unchanged.
+
+Writes ``<out>/report.json``, ``<out>/report.md`` and a BOP results CSV.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from service import metrics
+from service.geometry import rotation_angle_deg
+from service.pipeline import RefineTarget, prepare_rendered
+
+VISIBILITY_BINS = (("visib>=0.7", 0.7, 1.01), ("visib 0.4-0.7", 0.4, 0.7), ("visib<0.4", 0.0, 0.4))
+EVAL_KEYS = ("target", "source", "source_depth", "K_crop", "K", "pose_init", "pose_gt", "points", "diameter",
+             "visib_fract", "shape_seed")
+
+
+@dataclass
+class EvalConfig:
+    data: str = "data/synth-v1"
+    model: str = "models/gmflow-small"
+    method: str = "gmflow"  # gmflow | classical | init
+    backend: str = "onnx"  # onnx | torch (gmflow only)
+    checkpoint: str = ""  # torch backend: default <model>/checkpoint.pt
+    iterations: tuple[int, ...] = (1, 2, 4, 8)
+    default_iterations: int = 4  # the N that the headline, BOP metrics and AUROC use
+    batch_size: int = 8
+    limit: int = 0  # 0 = every sample
+    threads: int = 2
+    out: str = ""  # default: <model>/eval-<data name>[-<method>]
+    name: str = ""  # label in the report
+
+
+class BatchRefiner(Protocol):
+    def refine(self, batch: dict[str, np.ndarray], iterations: int) -> tuple[list[np.ndarray], np.ndarray]:
+        """Returns the poses after each of ``iterations`` steps, each (B, 4, 4), and scores (B,)."""
+
+
+class OnnxGMFlow:
+    """The service's ONNX loop on benchmark crops."""
+
+    def __init__(self, model_dir: str, threads: int) -> None:
+        from service.model import OnnxRefinerModel  # noqa: PLC0415
+        from service.pipeline import RefinementPipeline  # noqa: PLC0415
+
+        self.model = OnnxRefinerModel(model_dir, intra_op_threads=threads)
+        # Crops and renders come with the benchmark: no catalog or renderer needed.
+        self.pipeline = RefinementPipeline(self.model, catalog=None, renderers=None)
+
+    def refine(self, batch: dict[str, np.ndarray], iterations: int) -> tuple[list[np.ndarray], np.ndarray]:
+        prepared = [prepare_rendered(RefineTarget(str(int(batch["shape_seed"][i])), batch["pose_init"][i].astype(np.float64)),
+                                     batch["K_crop"][i].astype(np.float64), batch["target"][i], batch["source"][i],
+                                     batch["source_depth"][i])
+                    for i in range(len(batch["diameter"]))]
+        results, _, _ = self.pipeline.iterate(prepared, iterations, return_trace=True)
+        poses = [np.stack([r.trace[k] for r in results]) for k in range(iterations)]
+        return poses, np.array([r.score for r in results])
+
+
+class TorchGMFlow:
+    """The PyTorch model of a checkpoint (float32, eval mode); scores as the service computes them."""
+
+    def __init__(self, checkpoint: str, threads: int) -> None:
+        import torch  # noqa: PLC0415
+
+        from model_export.train import model_from_checkpoint  # noqa: PLC0415
+
+        torch.set_num_threads(threads)
+        self.torch = torch
+        self.model, _ = model_from_checkpoint(checkpoint)
+        self.stride = 8
+
+    def refine(self, batch: dict[str, np.ndarray], iterations: int) -> tuple[list[np.ndarray], np.ndarray]:
+        from service.pipeline import flow_consistency, score_from_consistency  # noqa: PLC0415
+
+        t = self.torch
+        with t.no_grad():
+            image = lambda k: t.from_numpy(batch[k]).permute(0, 3, 1, 2).float()
+            out = self.model(image("target"), image("source"), t.from_numpy(batch["source_depth"]),
+                             t.from_numpy(batch["K_crop"]).float(), t.from_numpy(batch["pose_init"]).float(), iterations)
+        poses = [p.double().numpy() for p in out.poses]
+        last_flow = out.flows_inter[-1].numpy()
+        scores = []
+        for i in range(len(batch["diameter"])):
+            p = prepare_rendered(RefineTarget("", batch["pose_init"][i].astype(np.float64)),
+                                 batch["K_crop"][i].astype(np.float64), batch["target"][i], batch["source"][i],
+                                 batch["source_depth"][i])
+            scores.append(score_from_consistency(flow_consistency(p, poses[-1][i], last_flow[i], self.stride)))
+        return poses, np.array(scores)
+
+
+class InitialPoses:
+    def refine(self, batch: dict[str, np.ndarray], iterations: int) -> tuple[list[np.ndarray], np.ndarray]:
+        pose = batch["pose_init"].astype(np.float64)
+        return [pose] * iterations, np.zeros(len(pose))
+
+
+def make_refiner(cfg: EvalConfig) -> BatchRefiner:
+    if cfg.method == "init":
+        return InitialPoses()
+    if cfg.method == "classical":
+        from model_export.classical import ShardClassicalRefiner  # noqa: PLC0415
+
+        return ShardClassicalRefiner()
+    if cfg.backend == "onnx":
+        return OnnxGMFlow(cfg.model, cfg.threads)
+    if cfg.backend == "torch":
+        return TorchGMFlow(cfg.checkpoint or str(Path(cfg.model) / "checkpoint.pt"), cfg.threads)
+    raise ValueError(f"unknown backend {cfg.backend!r}")
+
+
+def load_benchmark(folder: str | Path, limit: int = 0) -> dict[str, np.ndarray]:
+    """Every shard of the folder, concatenated in shard order (only the keys evaluation needs)."""
+    shards = sorted(Path(folder).glob("shard_*.npz"))
+    if not shards:
+        raise FileNotFoundError(f"no shard_*.npz in {folder} (python -m model_export.synth --split synth-v1 --out {folder})")
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in EVAL_KEYS}
+    for path in shards:
+        with np.load(path) as z:
+            for k in EVAL_KEYS:
+                parts[k].append(z[k])
+    data = {k: np.concatenate(v) for k, v in parts.items()}
+    if limit:
+        data = {k: v[:limit] for k, v in data.items()}
+    # the classical baseline needs the full images; load them only then (they are large)
+    data["_shards"] = np.array([str(p) for p in shards])
+    return data
+
+
+@dataclass
+class SampleErrors:
+    """Per-sample errors; index 0 of ``add`` is the initial pose, then one per iteration."""
+
+    add: np.ndarray  # (S, 1 + N_max) metres
+    rot_deg: np.ndarray  # (S, 1 + N_max)
+    mssd: np.ndarray  # (S, 2) metres: initial, default N
+    mspd: np.ndarray  # (S, 2) pixels: initial, default N
+    score: np.ndarray  # (S,)
+    diameter: np.ndarray
+    visib: np.ndarray
+    object_id: np.ndarray
+    seconds: float = 0.0
+    poses: np.ndarray = field(default=None)  # (S, 4, 4) at the default N
+
+
+def run(cfg: EvalConfig, progress: bool = True) -> SampleErrors:
+    from tqdm import tqdm  # noqa: PLC0415
+
+    data = load_benchmark(cfg.data, cfg.limit)
+    n_max = max(cfg.iterations)
+    n = len(data["diameter"])
+    refiner = make_refiner(cfg)
+    if cfg.method == "classical":
+        refiner.attach(data)
+    add = np.zeros((n, 1 + n_max))
+    rot = np.zeros((n, 1 + n_max))
+    mssd = np.zeros((n, 2))
+    mspd = np.zeros((n, 2))
+    scores = np.zeros(n)
+    final = np.zeros((n, 4, 4))
+    seconds = 0.0
+    identity = [np.eye(4)]
+    for start in tqdm(range(0, n, cfg.batch_size), desc=f"eval {cfg.method}", disable=not progress):
+        idx = np.arange(start, min(start + cfg.batch_size, n))
+        batch = {k: v[idx] for k, v in data.items() if k in EVAL_KEYS}
+        batch["index"] = idx
+        t0 = time.perf_counter()
+        poses, batch_scores = refiner.refine(batch, n_max)
+        seconds += time.perf_counter() - t0
+        scores[idx] = batch_scores
+        for j, i in enumerate(idx):
+            gt = batch["pose_gt"][j].astype(np.float64)
+            pts = batch["points"][j].astype(np.float64)
+            K = batch["K"][j].astype(np.float64)
+            trail = [batch["pose_init"][j].astype(np.float64)] + [p[j] for p in poses]
+            for k, pose in enumerate(trail):
+                add[i, k] = metrics.add(pose, gt, pts)
+                rot[i, k] = rotation_angle_deg(pose[:3, :3], gt[:3, :3])
+            final[i] = trail[cfg.default_iterations]
+            for c, pose in enumerate((trail[0], trail[cfg.default_iterations])):
+                mssd[i, c] = metrics.mssd(pose, gt, pts, identity)
+                mspd[i, c] = metrics.mspd(pose, gt, pts, K, identity)
+    return SampleErrors(add, rot, mssd, mspd, scores, data["diameter"].astype(np.float64),
+                        data["visib_fract"].astype(np.float64), data["shape_seed"], seconds / max(n, 1), final)
+
+
+def auroc(scores: np.ndarray, positive: np.ndarray) -> float:
+    """Area under the ROC curve of ``scores`` for ``positive`` (Mann-Whitney U / n_pos n_neg)."""
+    from scipy.stats import rankdata  # noqa: PLC0415
+
+    pos, neg = int(positive.sum()), int((~positive).sum())
+    if pos == 0 or neg == 0:
+        return float("nan")
+    ranks = rankdata(scores)
+    return float((ranks[positive].sum() - pos * (pos + 1) / 2) / (pos * neg))
+
+
+def summarize(err: SampleErrors, cfg: EvalConfig) -> dict:
+    columns = {"init": 0, **{f"N={k}": k for k in cfg.iterations}}
+    bins = {"all": np.ones(len(err.diameter), bool)}
+    bins.update({name: (err.visib >= lo) & (err.visib < hi) for name, lo, hi in VISIBILITY_BINS})
+    table: dict[str, dict] = {}
+    for thr in (0.05, 0.1):
+        for bin_name, sel in bins.items():
+            row = {}
+            for col, k in columns.items():
+                hits = err.add[sel, k] < thr * err.diameter[sel]
+                row[col] = round(100 * float(hits.mean()), 2) if sel.any() else float("nan")
+            table[f"ADD-{thr}d {bin_name}"] = row | {"count": int(sel.sum())}
+    # per object: mean over objects of each object's recall (BOP-style "averaged over objects")
+    per_object = {}
+    for col, k in columns.items():
+        recalls = [float((err.add[err.object_id == o, k] < 0.1 * err.diameter[err.object_id == o]).mean())
+                   for o in np.unique(err.object_id)]
+        per_object[col] = round(100 * float(np.mean(recalls)), 2)
+    n_def = cfg.default_iterations
+    correct = err.add[:, n_def] < 0.1 * err.diameter
+    bop = {}
+    for c, label in enumerate(("init", f"N={n_def}")):
+        bop[label] = {
+            "AR_MSSD": round(100 * float(np.mean([metrics.recall(err.mssd[:, c] / err.diameter, [t])
+                                                   for t in metrics.BOP_MSSD_THRESHOLDS])), 2),
+            "AR_MSPD": round(100 * float(np.mean([metrics.recall(err.mspd[:, c], [t])
+                                                   for t in metrics.BOP_MSPD_THRESHOLDS])), 2),
+        }
+    return {
+        "name": cfg.name or f"{cfg.method}" + (f"/{cfg.backend}" if cfg.method == "gmflow" else ""),
+        "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
+        "samples": int(len(err.diameter)),
+        "objects": int(len(np.unique(err.object_id))),
+        "add_recall_pct": table,
+        "add01_recall_per_object_mean_pct": per_object,
+        "median_rotation_error_deg": {col: round(float(np.median(err.rot_deg[:, k])), 3) for col, k in columns.items()},
+        "median_add_over_diameter": {col: round(float(np.median(err.add[:, k] / err.diameter)), 4)
+                                     for col, k in columns.items()},
+        "bop": bop,
+        "score_auroc_add01": None if cfg.method != "gmflow" else round(auroc(err.score, correct), 4),
+        "seconds_per_refinement": round(err.seconds, 5),
+        "seconds_note": f"wall time of the refiner per sample at batch {cfg.batch_size}, {cfg.threads} threads, "
+                        f"N={max(cfg.iterations)} (crop and render excluded: see gmflow bench)",
+    }
+
+
+def markdown(report: dict) -> str:
+    cols = list(next(iter(report["add_recall_pct"].values())).keys())
+    lines = [f"# Evaluation: {report['name']} on {Path(report['config']['data']).name}", "",
+             f"{report['samples']} samples, {report['objects']} objects. Command: `{report.get('command', '')}`", "",
+             "| metric | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    for metric, row in report["add_recall_pct"].items():
+        lines.append(f"| {metric} | " + " | ".join(str(row[c]) for c in cols) + " |")
+    po = report["add01_recall_per_object_mean_pct"]
+    lines.append("| ADD-0.1d mean over objects | " + " | ".join(str(po.get(c, "")) for c in cols) + " |")
+    rot = report["median_rotation_error_deg"]
+    lines.append("| median rotation error (deg) | " + " | ".join(str(rot.get(c, "")) for c in cols) + " |")
+    lines += ["", "BOP (no symmetries on synth-v1): " + ", ".join(
+        f"{k}: AR_MSSD {v['AR_MSSD']}, AR_MSPD {v['AR_MSPD']}" for k, v in report["bop"].items()),
+        f"Score AUROC (correct = ADD < 0.1 d at the default N): {report['score_auroc_add01']}",
+        f"Time: {1e3 * report['seconds_per_refinement']:.1f} ms per refinement ({report['seconds_note']})", ""]
+    return "\n".join(lines)
+
+
+def write_bop_csv(path: Path, err: SampleErrors, scene_id: int = 0) -> None:
+    """BOP19 results format: scene_id,im_id,obj_id,score,R,t,time (R row-major, t in mm)."""
+    with open(path, "w") as f:
+        f.write("scene_id,im_id,obj_id,score,R,t,time\n")
+        for i, pose in enumerate(err.poses):
+            r = " ".join(f"{v:.8f}" for v in pose[:3, :3].reshape(-1))
+            t = " ".join(f"{1000 * v:.4f}" for v in pose[:3, 3])
+            f.write(f"{scene_id},{i},{int(err.object_id[i])},{err.score[i]:.5f},{r},{t},{err.seconds:.5f}\n")
+
+
+def evaluate(cfg: EvalConfig, progress: bool = True, command: str = "") -> dict:
+    if cfg.default_iterations not in cfg.iterations:
+        raise ValueError(f"--default-iterations {cfg.default_iterations} must be one of --iterations")
+    err = run(cfg, progress)
+    report = summarize(err, cfg)
+    report["command"] = command
+    suffix = "" if cfg.method == "gmflow" and cfg.backend == "onnx" else "-" + cfg.method + (
+        f"-{cfg.backend}" if cfg.method == "gmflow" else "")
+    out = Path(cfg.out or Path(cfg.model) / f"eval-{Path(cfg.data).name}{suffix}")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "report.json").write_text(json.dumps(report, indent=1))
+    (out / "report.md").write_text(markdown(report))
+    write_bop_csv(out / "bop_results.csv", err)
+    np.savez_compressed(out / "errors.npz", add=err.add, rot_deg=err.rot_deg, score=err.score,
+                        diameter=err.diameter, visib=err.visib, object_id=err.object_id)
+    report["out"] = str(out)
+    return report
+
+
+def main(argv: list[str] | None = None) -> None:
+    import sys  # noqa: PLC0415
+
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    defaults = EvalConfig()
+    parser.add_argument("--data", default=defaults.data, help="benchmark shard folder (synth-v1)")
+    parser.add_argument("--model", default=defaults.model, help="exported model folder")
+    parser.add_argument("--method", choices=["gmflow", "classical", "init"], default=defaults.method)
+    parser.add_argument("--backend", choices=["onnx", "torch"], default=defaults.backend)
+    parser.add_argument("--checkpoint", default="", help="torch backend (default <model>/checkpoint.pt)")
+    parser.add_argument("--iterations", default="1,2,4,8", help="comma-separated N to report")
+    parser.add_argument("--default-iterations", type=int, default=defaults.default_iterations)
+    parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
+    parser.add_argument("--limit", type=int, default=0, help="first N samples only (0 = all)")
+    parser.add_argument("--threads", type=int, default=defaults.threads)
+    parser.add_argument("--out", default="", help="report folder (default <model>/eval-<data>)")
+    parser.add_argument("--name", default="")
+    args = parser.parse_args(argv)
+    cfg = EvalConfig(data=args.data, model=args.model, method=args.method, backend=args.backend,
+                     checkpoint=args.checkpoint, iterations=tuple(int(x) for x in args.iterations.split(",")),
+                     default_iterations=args.default_iterations, batch_size=args.batch_size, limit=args.limit,
+                     threads=args.threads, out=args.out, name=args.name)
+    report = evaluate(cfg, command="python -m model_export.evaluate " + " ".join(argv if argv is not None else sys.argv[1:]))
+    print(markdown(report))
+    print(f"wrote {report['out']}")
+
+
+if __name__ == "__main__":
+    main()
