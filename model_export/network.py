@@ -42,6 +42,12 @@ class GMFlowConfig:
     motion_dim: int = 80  # motion encoder output (incl. the 2 flow channels)
     gmc_dim: int = 64  # D of the Global Motion Capture
     pose_head_widths: tuple[int, int, int] = (64, 96, 128)
+    # Units of the pose head's translation outputs: (v_x, v_y) in crop pixels and log v_z per
+    # unit of the last layer.  A 1-2 cm offset at 0.8 m is 5-40 crop pixels; without this
+    # scale the zero-initialised last layer needs weights ~20x larger and AdamW at lr 4e-4
+    # took thousands of steps to grow them (the translation barely moved after 5k steps).
+    pose_translation_scale: tuple[float, float, float] = (16.0, 16.0, 0.1)
+    pose_rotation_scale: float = 4.0  # the same for the 6D rotation's offset from the identity
     use_gmc: bool = True  # False = ablation B0 (no global motion)
     shape_constraint: bool = True  # False = ablation C0 (query with the intermediate flow)
 
@@ -304,7 +310,8 @@ class PoseHead(nn.Module):
     -> FC -> (6D rotation, v_x, v_y, log v_z).  The last layer starts at zero and the 6D
     output is added to the identity's, so the first prediction is the identity update."""
 
-    def __init__(self, hidden_dim: int, widths: tuple[int, int, int], feature_size: int) -> None:
+    def __init__(self, hidden_dim: int, widths: tuple[int, int, int], feature_size: int,
+                 translation_scale: tuple[float, float, float] = (1.0, 1.0, 1.0), rotation_scale: float = 1.0) -> None:
         super().__init__()
         self.flow_enc = nn.Sequential(nn.Conv2d(4, 32, 7, padding=3), nn.ReLU(), nn.Conv2d(32, 32, 3, padding=1), nn.ReLU())
         w1, w2, w3 = widths
@@ -319,11 +326,13 @@ class PoseHead(nn.Module):
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
         self.register_buffer("identity_6d", torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0]), persistent=False)
+        self.register_buffer("translation_scale", torch.tensor(translation_scale, dtype=torch.float32), persistent=False)
+        self.rotation_scale = float(rotation_scale)
 
     def forward(self, h: torch.Tensor, flow: torch.Tensor, flow_inter: torch.Tensor, geometry: torch.Tensor):
         x = torch.cat([h, self.flow_enc(torch.cat([flow, flow_inter], dim=1)), geometry], dim=1)
         y = self.out(self.fc(self.convs(x)))
-        return y[:, :6] + self.identity_6d, y[:, 6:]
+        return y[:, :6] * self.rotation_scale + self.identity_6d, y[:, 6:] * self.translation_scale
 
 
 class GMFlowStep(nn.Module):
@@ -340,7 +349,8 @@ class GMFlowStep(nn.Module):
         gru_in = cfg.context_dim + cfg.motion_dim + (cfg.gmc_dim if cfg.use_gmc else 0)
         self.gru = SepConvGRU(cfg.hidden_dim, gru_in)
         self.flow_head = FlowHead(cfg.hidden_dim)
-        self.pose_head = PoseHead(cfg.hidden_dim, cfg.pose_head_widths, cfg.input_size // 8)
+        self.pose_head = PoseHead(cfg.hidden_dim, cfg.pose_head_widths, cfg.input_size // 8, cfg.pose_translation_scale,
+                                  cfg.pose_rotation_scale)
 
     def forward(self, pyramid: list[torch.Tensor], hidden, context, geometry, flow, gmc_c=None, gmc_g=None):
         b, _, h, w = flow.shape

@@ -53,6 +53,7 @@ class TrainConfig:
     val_samples: int = 96
     log_every: int = 25
     extra: dict = field(default_factory=dict)
+    init_from: str = ""  # start from this checkpoint's weights (fresh optimiser and schedule) when no last.pt
 
 
 def model_config(tc: TrainConfig) -> GMFlowConfig:
@@ -143,6 +144,9 @@ def train(tc: TrainConfig) -> Path:
                 sched.step()
         step = int(ckpt["step"])
         print(f"resumed from {last} at step {step}")
+    elif tc.init_from:
+        model.load_state_dict(load_checkpoint(tc.init_from)["model"])
+        print(f"initialised from {tc.init_from}")
     train_model = torch.nn.parallel.DistributedDataParallel(model) if distributed else model
     data = ShardDataset(Path(tc.data))
     val = ShardDataset(Path(tc.val), max_samples=tc.val_samples) if tc.val else None

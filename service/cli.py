@@ -163,7 +163,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_bench)
 
     for name, module in (("train", "model_export.train"), ("export", "model_export.export"),
-                         ("eval", "model_export.evaluate"), ("synth", "model_export.synth")):
+                         ("eval", "model_export.evaluate"), ("synth", "model_export.synth"), ("bop", "model_export.bop")):
         p = sub.add_parser(name, help=f"{module} (training extra)", add_help=False)
         p.add_argument("rest", nargs=argparse.REMAINDER)
         p.set_defaults(func=_delegate(module))

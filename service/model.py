@@ -52,7 +52,12 @@ class OnnxRefinerModel:
             self.manifest = json.loads(manifest_path.read_text())
         except json.JSONDecodeError as exc:
             raise ModelError(f"{manifest_path}: invalid JSON ({exc})") from exc
-        for name, expected in self.manifest["sha256"].items():
+        digests = self.manifest.get("sha256")
+        graphs = {self.manifest.get("encoder", {}).get("file", "encoder.onnx"),
+                  self.manifest.get("step", {}).get("file", "step.onnx")}
+        if not isinstance(digests, dict) or not graphs <= set(digests):
+            raise ModelError(f"{manifest_path}: its sha256 table must cover {sorted(graphs)}")
+        for name, expected in digests.items():
             path = self.dir / name
             if not path.is_file():
                 raise ModelError(f"model file {path} is missing")
