@@ -14,7 +14,7 @@ from pathlib import Path
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
 
-def _default_path(env_name: str, relative: str) -> str:
+def _default_path(relative: str) -> str:
     """The shipped model / demo objects: next to the package in a checkout, or under
     ``GMFLOW_HOME`` (the container sets it)."""
     home = Path(os.environ.get("GMFLOW_HOME", REPO_ROOT))
@@ -25,8 +25,8 @@ def _default_path(env_name: str, relative: str) -> str:
 class ServerConfig:
     host: str = "0.0.0.0"
     port: int = 50051  # 0 = pick a free port (tests)
-    model: str = field(default_factory=lambda: _default_path("GMFLOW_MODEL", "models/gmflow-small"))
-    objects: str = field(default_factory=lambda: _default_path("GMFLOW_OBJECTS", "objects/demo"))
+    model: str = field(default_factory=lambda: _default_path("models/gmflow-small"))
+    objects: str = field(default_factory=lambda: _default_path("objects/demo"))
     metrics_port: int = 9090  # Prometheus /metrics; -1 = off, 0 = pick a free port
     workers: int = 2  # requests computed concurrently (one renderer + ORT run each)
     queue_size: int = 8  # admitted requests waiting for a worker; beyond: RESOURCE_EXHAUSTED

@@ -1,0 +1,10 @@
+# Grafana datasource provisioning: the compose Prometheus, under a fixed uid the dashboard names.
+apiVersion: 1
+datasources:
+  - name: Prometheus
+    uid: prometheus
+    type: prometheus
+    access: proxy
+    url: http://prometheus:9090
+    isDefault: true
+    editable: false
