@@ -208,6 +208,8 @@ def run(cfg: EvalConfig, progress: bool = True) -> SampleErrors:
             for c, pose in enumerate((trail[0], trail[cfg.default_iterations])):
                 mssd[i, c] = metrics.mssd(pose, gt, pts, identity)
                 mspd[i, c] = metrics.mspd(pose, gt, pts, K, identity)
+    if hasattr(refiner, "close"):  # the classical baseline owns a GL renderer
+        refiner.close()
     return SampleErrors(add, rot, mssd, mspd, scores, data["diameter"].astype(np.float64),
                         data["visib_fract"].astype(np.float64), data["shape_seed"], seconds / max(n, 1), final)
 
