@@ -450,6 +450,7 @@ def run(args: argparse.Namespace) -> int:
     renderers.close()
     print(format_report(result))
     if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=1) + "\n")
     return 0
 

@@ -37,8 +37,12 @@ def start_local_server(model: str = "", objects: str = "", extra: list[str] | No
         cmd += ["--objects", objects]
     proc = subprocess.Popen(cmd + (extra or []))
     deadline = time.monotonic() + 120
-    while not port_file.exists() or not port_file.read_text().strip():
+    # The server writes "<port> <metrics port>\n"; the newline marks a complete write.
+    while not port_file.exists() or not port_file.read_text().endswith("\n"):
         if proc.poll() is not None or time.monotonic() > deadline:
+            if proc.poll() is None:  # do not leave a half-started server behind
+                proc.kill()
+                proc.wait()
             raise RuntimeError("the demo server did not start")
         time.sleep(0.1)
     return proc, f"127.0.0.1:{port_file.read_text().split()[0]}"

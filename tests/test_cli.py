@@ -1,0 +1,137 @@
+"""``gmflow refine`` and ``gmflow demo`` end to end, as a user runs them (subprocesses)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from gmflow.v1 import refiner_pb2 as pb
+from gmflow.v1 import refiner_pb2_grpc as pb_grpc
+from service.client import pose_array
+from tests.support import DEMO_OBJECTS, REPO_ROOT, ServerProcess, encode_image, make_scenes, refine_request
+
+CLI_TIMEOUT_S = 180
+REFINED_COLOUR_RGB = (60, 255, 60)  # service.cli draws the refined outline in this colour
+
+
+def gmflow(*args: str, timeout_s: float = CLI_TIMEOUT_S) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "service.cli", *args], cwd=REPO_ROOT, capture_output=True,
+                          text=True, timeout=timeout_s)
+
+
+def parse_json_output(result: subprocess.CompletedProcess) -> dict:
+    assert result.returncode == 0, f"exit {result.returncode}\n{result.stdout}\n{result.stderr[-3000:]}"
+    return json.loads(result.stdout)
+
+
+def read_rgb(path: Path) -> np.ndarray:
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    assert image is not None, f"{path} is not a readable image"
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def has_colour(image: np.ndarray, rgb: tuple[int, int, int], tolerance: int = 10) -> bool:
+    return bool((np.abs(image.astype(int) - np.array(rgb)).max(axis=-1) <= tolerance).any())
+
+
+@pytest.fixture(scope="module")
+def server(shipped_model_dir):
+    with ServerProcess(model=shipped_model_dir, workers=1) as proc:
+        yield proc
+
+
+@pytest.fixture(scope="module")
+def scene(demo_catalog):
+    return make_scenes(demo_catalog, 1, seed=31)[0]
+
+
+@pytest.fixture()
+def scene_files(tmp_path, scene) -> tuple[Path, Path]:
+    image_path, pose_path = tmp_path / "scene.png", tmp_path / "pose.json"
+    image_path.write_bytes(encode_image(scene.image, ".png"))
+    pose0 = scene.poses_init[0]
+    pose_path.write_text(json.dumps({"rotation": pose0[:3, :3].reshape(-1).tolist(), "translation": pose0[:3, 3].tolist()}))
+    return image_path, pose_path
+
+
+def intrinsics_flags(K: np.ndarray) -> list[str]:
+    return ["--fx", str(K[0, 0]), "--fy", str(K[1, 1]), "--cx", str(K[0, 2]), "--cy", str(K[1, 2])]
+
+
+def test_refine_prints_the_refined_pose_and_writes_an_overlay(server, scene, scene_files, tmp_path):
+    image_path, pose_path = scene_files
+    overlay = tmp_path / "overlay.png"
+    out = parse_json_output(gmflow(
+        "refine", "--target", server.target, "--image", str(image_path), "--object", scene.object_ids[0],
+        "--pose", f"@{pose_path}", *intrinsics_flags(scene.K), "--iterations", "3", "--trace",
+        "--overlay", str(overlay), "--objects", str(DEMO_OBJECTS)))
+    assert out["object_id"] == scene.object_ids[0]
+    assert out["iterations"] == 3 and len(out["trace"]) == 3
+    assert 0.0 <= out["score"] <= 1.0
+    assert out["timings_ms"]["total_ms"] > 0 and out["request_id"]
+    pose = np.eye(4)
+    pose[:3, :3] = np.reshape(out["pose"]["rotation"], (3, 3))
+    pose[:3, 3] = out["pose"]["translation"]
+
+    # The CLI's answer is the server's answer for the same file and pose.
+    with server.channel() as channel:
+        direct = pb_grpc.PoseRefinerStub(channel).RefinePose(
+            refine_request(scene, image=pb.Image(encoded=image_path.read_bytes()), iterations=3), timeout=30)
+    np.testing.assert_allclose(pose, pose_array(direct.pose), atol=1e-9)
+
+    drawn = read_rgb(overlay)
+    assert drawn.shape == scene.image.shape
+    assert (drawn != scene.image).any(axis=-1).sum() > 100  # outlines were drawn
+    assert has_colour(drawn, REFINED_COLOUR_RGB)
+
+
+def test_refine_accepts_an_inline_4x4_pose(server, scene, scene_files):
+    image_path, pose_path = scene_files
+    from_file = parse_json_output(gmflow(
+        "refine", "--target", server.target, "--image", str(image_path), "--object", scene.object_ids[0],
+        "--pose", f"@{pose_path}", *intrinsics_flags(scene.K)))
+    inline = parse_json_output(gmflow(
+        "refine", "--target", server.target, "--image", str(image_path), "--object", scene.object_ids[0],
+        "--pose", json.dumps(scene.poses_init[0].tolist()), *intrinsics_flags(scene.K)))
+    np.testing.assert_allclose(inline["pose"]["rotation"], from_file["pose"]["rotation"], atol=1e-9)
+    np.testing.assert_allclose(inline["pose"]["translation"], from_file["pose"]["translation"], atol=1e-9)
+
+
+def test_refine_fails_with_the_status_for_an_unknown_object(server, scene, scene_files):
+    image_path, pose_path = scene_files
+    result = gmflow("refine", "--target", server.target, "--image", str(image_path), "--object", "4040",
+                    "--pose", f"@{pose_path}", *intrinsics_flags(scene.K))
+    assert result.returncode != 0
+    assert "NOT_FOUND" in result.stderr and "4040" in result.stderr
+
+
+def _check_demo_report(report: dict, overlay: Path) -> None:
+    for key in ("before", "after"):
+        errors = report[key]
+        assert np.isfinite([errors["add_mm"], errors["rotation_deg"], errors["translation_mm"]]).all()
+    assert report["before"]["add_mm"] > 0  # the demo really perturbed the pose
+    assert report["iterations"] > 0 and 0.0 <= report["score"] <= 1.0
+    image = read_rgb(overlay)
+    assert image.shape == (480, 640, 3)
+    assert has_colour(image, REFINED_COLOUR_RGB)
+
+
+def test_demo_against_a_running_server(server, tmp_path):
+    overlay = tmp_path / "demo.png"
+    report = parse_json_output(gmflow("demo", "--target", server.target, "--seed", "4", "--object", "3",
+                                      "--overlay", str(overlay)))
+    assert report["object_id"] == "3"
+    _check_demo_report(report, overlay)
+
+
+def test_demo_starts_its_own_server(shipped_model_dir, tmp_path):
+    overlay = tmp_path / "demo.png"
+    report = parse_json_output(gmflow("demo", "--start-server", "--model", str(shipped_model_dir), "--seed", "2",
+                                      "--overlay", str(overlay)))
+    _check_demo_report(report, overlay)

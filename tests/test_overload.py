@@ -1,0 +1,188 @@
+"""Overload and shutdown under load (reliability suite).
+
+The documented overload answer is RESOURCE_EXHAUSTED: at most ``workers`` calls compute and
+``queue_size`` wait; the rest are refused at once (service/admission.py), so admitted calls
+keep a bounded latency instead of queueing without end.  At SIGTERM no admitted call is lost:
+each completes, and new ones are refused up front with UNAVAILABLE."""
+
+from __future__ import annotations
+
+import signal
+import statistics
+import threading
+import time
+from dataclasses import dataclass
+
+import grpc
+import numpy as np
+import pytest
+from grpc_health.v1 import health_pb2
+
+from gmflow.v1 import refiner_pb2_grpc as pb_grpc
+from tests.support import ServerProcess, make_scenes, refine_request, scrape_metrics, wait_until
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
+
+WORKERS, QUEUE = 1, 2
+CAPACITY = WORKERS + QUEUE
+CONCURRENCY = 4 * CAPACITY  # the burst: four times what the server admits
+BURST_S = 8.0
+DEADLINE_S = 10.0
+BACKOFF_S = 0.05  # what the proto asks of a client refused with RESOURCE_EXHAUSTED
+GRACE_S = 30.0  # ample for the admitted work; the server exits as soon as it is done
+OK, EXHAUSTED, UNAVAILABLE = grpc.StatusCode.OK, grpc.StatusCode.RESOURCE_EXHAUSTED, grpc.StatusCode.UNAVAILABLE
+# UNAVAILABLE messages of calls refused before any work: admission closed, the listener closed,
+# or the transport refusing a new stream after GOAWAY.
+REFUSED_UP_FRONT = ("shutting down", "failed to connect", "Connection refused", "GOAWAY")
+
+
+@dataclass(frozen=True)
+class Call:
+    start: float  # time.monotonic()
+    end: float
+    code: grpc.StatusCode
+    details: str
+
+    @property
+    def latency(self) -> float:
+        return self.end - self.start
+
+
+class ClosedLoop:
+    """``concurrency`` clients, each sending its next call when the previous one returns
+    (after ``BACKOFF_S`` when refused); a client leaves on UNAVAILABLE (server gone)."""
+
+    def __init__(self, stub, request, concurrency: int) -> None:
+        self.stub, self.request = stub, request
+        self.calls: list[Call] = []
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._threads = [threading.Thread(target=self._client, daemon=True) for _ in range(concurrency)]
+
+    def _client(self) -> None:
+        while not self._stop.is_set():
+            start = time.monotonic()
+            try:
+                self.stub.RefinePose(self.request, timeout=DEADLINE_S)
+                code, details = OK, ""
+            except grpc.RpcError as err:
+                code, details = err.code(), err.details() or ""
+            with self._lock:
+                self.calls.append(Call(start, time.monotonic(), code, details))
+            if code == UNAVAILABLE:
+                return
+            if code == EXHAUSTED:
+                self._stop.wait(BACKOFF_S)
+
+    def start(self) -> "ClosedLoop":
+        for t in self._threads:
+            t.start()
+        return self
+
+    def count(self, code: grpc.StatusCode) -> int:
+        with self._lock:
+            return sum(c.code == code for c in self.calls)
+
+    def stop(self, timeout_s: float = 60.0) -> list[Call]:
+        self._stop.set()
+        return self.join(timeout_s)
+
+    def join(self, timeout_s: float = 60.0) -> list[Call]:
+        deadline = time.monotonic() + timeout_s
+        for t in self._threads:
+            t.join(max(0.0, deadline - time.monotonic()))
+        assert not any(t.is_alive() for t in self._threads), "a client never got its answer"
+        return list(self.calls)
+
+
+@pytest.fixture(scope="module")
+def scene(demo_catalog):
+    return make_scenes(demo_catalog, 1, seed=51)[0]
+
+
+def _admission_gauges(server: ServerProcess) -> tuple[float, float]:
+    m = scrape_metrics(server.metrics_url)
+    return m.value("gmflow_requests_in_flight"), m.value("gmflow_requests_queued")
+
+
+def test_burst_at_four_times_capacity(shipped_model_dir, scene):
+    request = refine_request(scene)
+    with ServerProcess(model=shipped_model_dir, workers=WORKERS, queue_size=QUEUE) as server:
+        with server.channel() as channel:
+            stub = pb_grpc.PoseRefinerStub(channel)
+            single = []
+            for _ in range(5):  # unloaded latency, the yardstick of the bound below
+                t0 = time.monotonic()
+                stub.RefinePose(request, timeout=DEADLINE_S)
+                single.append(time.monotonic() - t0)
+            unloaded = statistics.median(single)
+
+            load = ClosedLoop(stub, request, CONCURRENCY).start()
+            peak_in_flight = peak_queued = 0.0
+            end = time.monotonic() + BURST_S
+            while time.monotonic() < end:  # watch admission from the server's side meanwhile
+                in_flight, queued = _admission_gauges(server)
+                peak_in_flight, peak_queued = max(peak_in_flight, in_flight), max(peak_queued, queued)
+                time.sleep(0.05)
+            calls = load.stop()
+
+            codes = {c.code for c in calls}
+            assert codes <= {OK, EXHAUSTED}, {c.code.name: c.details for c in calls if c.code not in (OK, EXHAUSTED)}
+            admitted = [c.latency for c in calls if c.code == OK]
+            refused = [c for c in calls if c.code == EXHAUSTED]
+            assert len(admitted) >= 5 and refused, f"{len(admitted)} admitted, {len(refused)} refused"
+            assert max(c.latency for c in calls) < DEADLINE_S  # none ran past its deadline
+            assert peak_in_flight <= WORKERS and peak_queued <= QUEUE
+            # An admitted call waits for at most the queue ahead of it: p99 is a few service
+            # times (CAPACITY of them, with slack for the load generator sharing the CPU), not
+            # the whole burst.
+            p99 = float(np.percentile(admitted, 99))
+            bound = 2.5 * (CAPACITY + 1) * unloaded
+            assert p99 < bound, f"p99 {p99:.3f} s vs bound {bound:.3f} s (unloaded {unloaded:.3f} s)"
+            # Refused by admission, or by gRPC's own concurrency backstop (same code).
+            by_admission = [c for c in refused if "capacity" in c.details]
+            assert all(c in by_admission or "Concurrent RPC limit" in c.details for c in refused), \
+                {c.details for c in refused}
+            print(f"\nburst: {len(calls)} calls, {len(admitted)} OK, {len(refused)} RESOURCE_EXHAUSTED, "
+                  f"p50 {np.median(admitted):.3f} s, p99 {p99:.3f} s, unloaded {unloaded:.3f} s")
+
+            # Healthy afterwards: nothing stuck in admission, health SERVING, calls served.
+            wait_until(lambda: _admission_gauges(server) == (0.0, 0.0), 30, "admission to drain")
+            assert server.health() == health_pb2.HealthCheckResponse.SERVING
+            stub.RefinePose(request, timeout=DEADLINE_S)
+            handled = scrape_metrics(server.metrics_url)
+            assert handled.value("grpc_server_handled_total", grpc_method="RefinePose",
+                                 grpc_code="RESOURCE_EXHAUSTED") == len(by_admission)
+
+
+def test_sigterm_under_load_loses_no_admitted_call(shipped_model_dir, scene):
+    request = refine_request(scene)
+    with ServerProcess("--grace-s", str(GRACE_S), model=shipped_model_dir, workers=WORKERS,
+                       queue_size=QUEUE) as server:
+        with server.channel() as channel:
+            load = ClosedLoop(pb_grpc.PoseRefinerStub(channel), request, CONCURRENCY).start()
+            wait_until(lambda: load.count(OK) >= 3, 60, "the load to run")
+            wait_until(lambda: _admission_gauges(server) == (WORKERS, QUEUE), 30, "admission full")
+            t_signal = time.monotonic()
+            server.signal(signal.SIGTERM)
+            calls = load.join(GRACE_S + 30)  # every client ends: on UNAVAILABLE, once refused
+            exit_code = server.proc.wait(GRACE_S + 10)
+            t_exit = time.monotonic()
+            log = server.log()
+
+    assert exit_code == 0, log[-2000:]
+    assert t_exit - t_signal < GRACE_S + 2.0
+    for c in calls:
+        assert c.code in (OK, EXHAUSTED, UNAVAILABLE), f"{c.code.name}: {c.details}"
+        if c.code == UNAVAILABLE:  # refused before any work, never dropped half-way
+            assert any(s in c.details for s in REFUSED_UP_FRONT), c.details
+    # A call in flight at SIGTERM was admitted (so it completes) or refused by admission
+    # (full, or closing); nothing in between.
+    spanning = [c for c in calls if c.start < t_signal < c.end]
+    assert all(c.code in (OK, EXHAUSTED) or "shutting down" in c.details for c in spanning), spanning
+    completed_in_drain = [c for c in calls if c.code == OK and c.end > t_signal]
+    assert completed_in_drain, "the admitted calls at SIGTERM must complete during the drain"
+    assert all(c.latency < DEADLINE_S for c in calls)
+    print(f"\nSIGTERM under load: {len(calls)} calls, {len(completed_in_drain)} completed during the drain, "
+          f"{sum(c.code == UNAVAILABLE for c in calls)} refused with UNAVAILABLE, exit after "
+          f"{t_exit - t_signal:.2f} s")

@@ -1,0 +1,138 @@
+"""Soak: over a thousand mixed requests through one server process.
+
+Bounds (stated here, reported in the README): resident memory grows by less than
+``RSS_GROWTH_BOUND_MB`` between the end of warm-up and the end of the run; GL renderers never
+exceed the RPC thread pool (one per thread at most) and stop growing; the mesh cache loads each
+mesh once and stays within its budget; the server-side median latency of the last 20 % of
+calls is within ``DRIFT_FACTOR`` of the first 20 %."""
+
+from __future__ import annotations
+
+import itertools
+import statistics
+import threading
+
+import grpc
+import numpy as np
+import pytest
+from grpc_health.v1 import health_pb2
+
+from gmflow.v1 import refiner_pb2 as pb
+from gmflow.v1 import refiner_pb2_grpc as pb_grpc
+from service.client import camera_message, image_message, pose_message
+from service.server import EXTRA_THREADS
+from tests.support import ServerProcess, make_scenes, refine_request, scrape_metrics
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]  # ~2 min on an idle 2-core machine
+
+TOTAL_REQUESTS = 1000
+WARMUP_REQUESTS = 150
+CLIENTS = 2
+WORKERS, QUEUE = 2, 8
+RSS_GROWTH_BOUND_MB = 50.0
+DRIFT_FACTOR = 2.0
+TIMEOUT_S = 30.0
+
+
+@pytest.fixture(scope="module")
+def workload(demo_catalog) -> list[tuple[str, object]]:
+    """One request per kind and object, cycled: single refinements of every object, a batched
+    pair, a short track, and a refused request (errors must not leak either)."""
+    singles = make_scenes(demo_catalog, 6, seed=61)
+    pair = make_scenes(demo_catalog, 1, seed=67, object_ids=["2", "6"])[0]
+    kinds: list[tuple[str, object]] = [("RefinePose", refine_request(s)) for s in singles]
+    kinds.append(("RefinePoses", pb.RefinePosesRequest(
+        image=image_message(pair.image), camera=camera_message(pair.K),
+        objects=[pb.ObjectPose(object_id=o, initial_pose=pose_message(p)) for o, p in zip(pair.object_ids, pair.poses_init)])))
+    start = pb.TrackPoseRequest(start=pb.TrackStart(object_id=singles[0].object_ids[0], camera=camera_message(singles[0].K),
+                                                    initial_pose=pose_message(singles[0].poses_init[0])))
+    frames = [pb.TrackPoseRequest(frame=pb.TrackFrame(image=image_message(singles[0].image), frame_id=i)) for i in range(2)]
+    kinds.append(("TrackPose", [start, *frames]))
+    bad = refine_request(singles[1])
+    bad.initial_pose.rotation[0] = 3.0
+    kinds.append(("Refused", bad))
+    return kinds
+
+
+def test_soak(shipped_model_dir, workload):
+    with ServerProcess(model=shipped_model_dir, workers=WORKERS, queue_size=QUEUE) as server:
+        with server.channel() as channel:
+            stub = pb_grpc.PoseRefinerStub(channel)
+            order = itertools.cycle(range(len(workload)))
+            lock = threading.Lock()
+            latencies_ms: list[float] = []  # server-side total of RefinePose calls, in send order
+            failures: list[str] = []
+            samples: dict[int, tuple[int, float, float]] = {}  # done -> (rss, renderers, cache bytes)
+            done = [0]
+
+            def one(kind: str, request) -> None:
+                if kind == "RefinePose":
+                    resp = stub.RefinePose(request, timeout=TIMEOUT_S)
+                    with lock:
+                        latencies_ms.append(resp.timings.total_ms)
+                elif kind == "RefinePoses":
+                    assert len(stub.RefinePoses(request, timeout=TIMEOUT_S).results) == 2
+                elif kind == "TrackPose":
+                    assert len(list(stub.TrackPose(iter(request), timeout=TIMEOUT_S))) == 2
+                else:
+                    try:
+                        stub.RefinePose(request, timeout=TIMEOUT_S)
+                        raise AssertionError("the refused request was served")
+                    except grpc.RpcError as err:
+                        assert err.code() == grpc.StatusCode.INVALID_ARGUMENT
+
+            def sample(at: int) -> None:
+                m = scrape_metrics(server.metrics_url)
+                samples[at] = (server.rss_bytes(), m.value("gmflow_renderers"), m.value("gmflow_mesh_cache_bytes"))
+
+            def client() -> None:
+                while True:
+                    with lock:
+                        if done[0] >= TOTAL_REQUESTS or failures:
+                            return
+                        index = next(order)
+                        done[0] += 1
+                        at = done[0]
+                    try:
+                        one(*workload[index])
+                    except (AssertionError, grpc.RpcError) as exc:
+                        with lock:
+                            failures.append(f"request {at} ({workload[index][0]}): {exc!r}")
+                    if at % 100 == 0 or at == WARMUP_REQUESTS:
+                        sample(at)
+
+            threads = [threading.Thread(target=client) for _ in range(CLIENTS)]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join()
+            sample(TOTAL_REQUESTS + 1)  # after the last call
+            metrics = scrape_metrics(server.metrics_url)
+            health = server.health()
+
+    assert not failures, failures[:5]
+    assert health == health_pb2.HealthCheckResponse.SERVING
+
+    rss_warm, renderers_warm, cache_warm = samples[WARMUP_REQUESTS]
+    rss_end, renderers_end, cache_end = samples[TOTAL_REQUESTS + 1]
+    growth_mb = (rss_end - rss_warm) / 2**20
+    rss_curve = {k: round(v[0] / 2**20, 1) for k, v in sorted(samples.items())}
+    print(f"\nsoak: {TOTAL_REQUESTS} requests; RSS MB by request count {rss_curve}; growth after warm-up "
+          f"{growth_mb:.1f} MB; renderers {renderers_warm:.0f} -> {renderers_end:.0f}")
+    assert growth_mb < RSS_GROWTH_BOUND_MB, rss_curve
+
+    # Renderers: one per RPC thread at most (GL contexts are per thread), and no new ones late in the run.
+    assert renderers_end <= WORKERS + QUEUE + EXTRA_THREADS
+    late = [v[1] for k, v in samples.items() if k >= TOTAL_REQUESTS // 2]
+    assert max(late) == min(late), f"renderers still growing late in the run: {late}"
+    # Mesh cache: every mesh loaded once (at warm-up), nothing reloaded or accumulated.
+    assert metrics.value("gmflow_mesh_cache_misses_total") == 6
+    assert cache_end == cache_warm
+    assert metrics.value("gmflow_requests_in_flight") == 0 and metrics.value("gmflow_requests_queued") == 0
+
+    steady = latencies_ms[WARMUP_REQUESTS * len(latencies_ms) // TOTAL_REQUESTS:]
+    fifth = len(steady) // 5
+    first, last = statistics.median(steady[:fifth]), statistics.median(steady[-fifth:])
+    print(f"server-side median latency: first 20 % {first:.1f} ms, last 20 % {last:.1f} ms")
+    assert last < DRIFT_FACTOR * first, f"latency drifted from {first:.1f} ms to {last:.1f} ms"
+    assert np.isfinite(latencies_ms).all()

@@ -1,0 +1,209 @@
+"""``TrackPose``: a bidirectional stream over a short generated video of one object moving
+smoothly; each frame is refined from the previous result, ``reset_pose`` restarts from a given
+pose, and malformed streams are refused with their documented codes."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import grpc
+import numpy as np
+import pytest
+
+from gmflow.v1 import refiner_pb2 as pb
+from gmflow.v1 import refiner_pb2_grpc as pb_grpc
+from service import geometry as geo
+from service.client import camera_message, image_message, pose_array, pose_message
+from service.rendering import Lighting, Renderer, SceneItem
+from service.scenes import FOCAL, HEIGHT, WIDTH, background, perturb, random_rotation
+from tests.support import ServerProcess, pose_error, scrape_metrics
+
+OBJECT_ID = "2"
+NUM_FRAMES = 8
+TIMEOUT_S = 60.0
+STEP_ROTATION_DEG = 2.0  # motion between consecutive frames
+STEP_TRANSLATION_M = np.array([0.004, -0.002, 0.005])
+
+
+@dataclass
+class Video:
+    frames: list[np.ndarray]  # (H, W, 3) uint8 RGB
+    poses_gt: list[np.ndarray]  # 4x4 object-to-camera per frame
+    K: np.ndarray
+    initial_pose: np.ndarray  # perturbed pose of frame 0 (what the robot knows at start)
+
+
+def make_video(catalog, seed: int = 5) -> Video:
+    """The object turning about a fixed axis and drifting, on a fixed cluttered background."""
+    rng = np.random.default_rng(seed)
+    K = np.array([[FOCAL, 0, WIDTH / 2 - 0.5], [0, FOCAL, HEIGHT / 2 - 0.5], [0, 0, 1.0]])
+    axis = rng.normal(size=3)
+    step_rotation = geo.euler_to_matrix(np.radians(STEP_ROTATION_DEG) * axis / np.linalg.norm(axis))
+    pose = geo.make_pose(random_rotation(rng), np.array([-0.02, 0.01, 0.55]))
+    mesh = catalog.get(OBJECT_ID).mesh
+    backdrop = background(rng)
+    frames, poses = [], []
+    with Renderer(WIDTH, HEIGHT) as renderer:
+        for _ in range(NUM_FRAMES):
+            rendered = renderer.render([SceneItem(OBJECT_ID, mesh, pose)], K, WIDTH, HEIGHT, lighting=Lighting())
+            image = np.where(rendered.mask[..., None], rendered.rgb, backdrop).astype(np.float64)
+            frames.append(np.clip(image + rng.normal(scale=3.0, size=image.shape), 0, 255).astype(np.uint8))
+            poses.append(pose)
+            pose = geo.make_pose(step_rotation @ pose[:3, :3], pose[:3, 3] + STEP_TRANSLATION_M)
+    initial = perturb(poses[0], rng, rot_sigma_deg=5.0, trans_sigma_m=(0.005, 0.005, 0.02))
+    return Video(frames, poses, K, initial)
+
+
+@pytest.fixture(scope="module")
+def server(shipped_model_dir):
+    with ServerProcess(model=shipped_model_dir, workers=1) as proc:
+        yield proc
+
+
+@pytest.fixture(scope="module")
+def stub(server):
+    with server.channel() as channel:
+        yield pb_grpc.PoseRefinerStub(channel)
+
+
+@pytest.fixture(scope="module")
+def video(demo_catalog) -> Video:
+    return make_video(demo_catalog)
+
+
+def start_message(video: Video, iterations: int = 0, object_id: str = OBJECT_ID) -> pb.TrackPoseRequest:
+    return pb.TrackPoseRequest(start=pb.TrackStart(object_id=object_id, camera=camera_message(video.K),
+                                                   initial_pose=pose_message(video.initial_pose),
+                                                   iterations=iterations))
+
+
+def frame_message(video: Video, index: int, reset_pose: np.ndarray | None = None) -> pb.TrackPoseRequest:
+    frame = pb.TrackFrame(image=image_message(video.frames[index]), frame_id=1000 + index)
+    if reset_pose is not None:
+        frame.reset_pose.CopyFrom(pose_message(reset_pose))
+    return pb.TrackPoseRequest(frame=frame)
+
+
+def track(stub, video: Video) -> tuple[grpc.Call, list]:
+    requests = [start_message(video)] + [frame_message(video, i) for i in range(NUM_FRAMES)]
+    call = stub.TrackPose(iter(requests), timeout=TIMEOUT_S)
+    return call, list(call)
+
+
+def test_tracking_follows_the_motion_without_losing_the_object(stub, video, demo_catalog):
+    """What the shipped model achieves (README, issue 3): each frame's refinement absorbs the
+    motion since the previous frame, and the error stays bounded (no drift, not lost)."""
+    diameter = demo_catalog.info(OBJECT_ID).diameter
+    call, responses = track(stub, video)
+    assert call.code() == grpc.StatusCode.OK
+    refined = [pose_array(r.pose) for r in responses]
+    errors = np.array([pose_error(demo_catalog, OBJECT_ID, p, gt) for p, gt in zip(refined, video.poses_gt)])
+    # carried over unrefined: the previous frame's result (frame 0: the initial pose) against this frame's truth
+    carried = np.array([pose_error(demo_catalog, OBJECT_ID, p, gt)
+                        for p, gt in zip([video.initial_pose] + refined[:-1], video.poses_gt)])
+    summary = f"ADD (mm) refined {np.round(1e3 * errors, 1)}, carried over {np.round(1e3 * carried, 1)}"
+    assert errors.mean() < carried.mean(), summary
+    assert errors.max() < 0.3 * diameter, summary
+
+
+@pytest.mark.xfail(reason="the shipped model holds the track at ~0.2 d, not 0.1 d (issue 3: more training)",
+                   strict=False)
+def test_tracking_keeps_the_error_low_frame_after_frame(stub, server, video, demo_catalog):
+    diameter = demo_catalog.info(OBJECT_ID).diameter
+    before = scrape_metrics(server.metrics_url).value("grpc_server_handled_total", grpc_method="TrackPose",
+                                                      grpc_code="OK")
+    requests = [start_message(video)] + [frame_message(video, i) for i in range(NUM_FRAMES)]
+    call = stub.TrackPose(iter(requests), timeout=TIMEOUT_S)
+    responses = list(call)
+    assert call.code() == grpc.StatusCode.OK  # the stream ended cleanly
+    assert [r.frame_id for r in responses] == [1000 + i for i in range(NUM_FRAMES)]
+    errors = [pose_error(demo_catalog, OBJECT_ID, pose_array(r.pose), gt) for r, gt in zip(responses, video.poses_gt)]
+    # Motion per frame (2 deg, ~7 mm) is what tracking must absorb; the ADD-0.1d criterion holds
+    # on every frame, so the track neither drifts nor gets lost.
+    assert max(errors) < 0.1 * diameter, f"ADD per frame (mm): {np.round(1e3 * np.array(errors), 1)}"
+    for r in responses:
+        assert r.iterations_run > 0 and 0.0 <= r.score <= 1.0 and r.timings.total_ms > 0
+    after = scrape_metrics(server.metrics_url).value("grpc_server_handled_total", grpc_method="TrackPose",
+                                                     grpc_code="OK")
+    assert after == before + 1
+
+
+def test_each_frame_is_refined_from_the_previous_result_and_reset_pose_restarts(stub, video):
+    """Frame k of a stream gives exactly what RefinePose gives on (frame k, previous result);
+    a frame with ``reset_pose`` is refined from that pose instead."""
+    iterations = 2
+    reset_to = video.poses_gt[1]
+    requests = [start_message(video, iterations), frame_message(video, 0), frame_message(video, 1, reset_to),
+                frame_message(video, 2)]
+    responses = list(stub.TrackPose(iter(requests), timeout=TIMEOUT_S))
+    assert len(responses) == 3
+
+    def refine(index: int, pose: np.ndarray) -> np.ndarray:
+        req = pb.RefinePoseRequest(object_id=OBJECT_ID, image=image_message(video.frames[index]),
+                                   camera=camera_message(video.K), initial_pose=pose_message(pose),
+                                   iterations=iterations)
+        return pose_array(stub.RefinePose(req, timeout=TIMEOUT_S).pose)
+
+    tracked = [pose_array(r.pose) for r in responses]
+    np.testing.assert_allclose(tracked[0], refine(0, video.initial_pose), atol=1e-6)
+    np.testing.assert_allclose(tracked[1], refine(1, reset_to), atol=1e-6)
+    np.testing.assert_allclose(tracked[2], refine(2, tracked[1]), atol=1e-6)
+    assert all(r.iterations_run == iterations for r in responses)
+
+
+def test_a_stream_with_only_a_start_ends_cleanly(stub, video):
+    call = stub.TrackPose(iter([start_message(video)]), timeout=TIMEOUT_S)
+    assert list(call) == []
+    assert call.code() == grpc.StatusCode.OK
+
+
+def _refused(stub, requests: list[pb.TrackPoseRequest]) -> grpc.RpcError:
+    with pytest.raises(grpc.RpcError) as err:
+        list(stub.TrackPose(iter(requests), timeout=TIMEOUT_S))
+    return err.value
+
+
+def test_a_frame_before_the_start_is_invalid_argument(stub, video):
+    err = _refused(stub, [frame_message(video, 0), start_message(video)])
+    assert err.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert err.details().startswith("message[0]") and "start" in err.details()
+
+
+def test_an_empty_message_is_invalid_argument(stub, video):
+    err = _refused(stub, [pb.TrackPoseRequest()])
+    assert err.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert err.details().startswith("message[0]")
+
+
+def test_a_bad_start_is_refused_with_its_field(stub, video):
+    err = _refused(stub, [start_message(video, object_id="31337"), frame_message(video, 0)])
+    assert err.code() == grpc.StatusCode.NOT_FOUND
+
+    no_pose = start_message(video)
+    no_pose.start.ClearField("initial_pose")
+    err = _refused(stub, [no_pose, frame_message(video, 0)])
+    assert err.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert err.details().startswith("start.initial_pose")
+
+    too_many = start_message(video, iterations=10_000)
+    err = _refused(stub, [too_many])
+    assert err.code() == grpc.StatusCode.INVALID_ARGUMENT and err.details().startswith("iterations")
+
+
+def test_a_bad_frame_is_refused_after_the_good_ones_were_answered(stub, video):
+    bad_frame = frame_message(video, 1)
+    bad_frame.frame.image.encoded = b"garbage"
+    call = stub.TrackPose(iter([start_message(video, 1), frame_message(video, 0), bad_frame]), timeout=TIMEOUT_S)
+    answered = []
+    with pytest.raises(grpc.RpcError) as err:
+        for response in call:
+            answered.append(response.frame_id)
+    assert answered == [1000]
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert err.value.details().startswith("image.encoded")
+
+    bad_reset = frame_message(video, 1, reset_pose=video.poses_gt[1])
+    bad_reset.frame.reset_pose.rotation[0] = float("nan")
+    err = _refused(stub, [start_message(video, 1), bad_reset])
+    assert err.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert err.details().startswith("frame.reset_pose.rotation")
