@@ -205,12 +205,13 @@ def _assert_same_pose(onnx_pose: np.ndarray, torch_pose: np.ndarray, what: str) 
 
 def test_the_moving_pose_head_really_moves_the_pose(moving_pair, demo_catalog, scenes):
     """Guard for the parity test: with the randomised head the poses change by far more than
-    the tolerances, so agreeing within them is not trivial."""
+    the tolerances (rotation 100x, translation 20x: the pose head's log-depth output is scaled by
+    0.1), so agreeing within them is not trivial."""
     scene = scenes[3]
     results, _, _ = run_pipeline(moving_pair, demo_catalog, scene, 8)
     for result, pose0 in zip(results, scene.poses_init):
         assert geo.rotation_angle_deg(result.pose[:3, :3], pose0[:3, :3]) > 100 * ROTATION_TOL_DEG
-        assert np.linalg.norm(result.pose[:3, 3] - pose0[:3, 3]) > 100 * TRANSLATION_TOL_M
+        assert np.linalg.norm(result.pose[:3, 3] - pose0[:3, 3]) > 20 * TRANSLATION_TOL_M
 
 
 def test_pipeline_geometry_input_matches_the_torch_twin(models, demo_catalog, scenes):

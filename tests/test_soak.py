@@ -121,10 +121,11 @@ def test_soak(shipped_model_dir, workload):
           f"{growth_mb:.1f} MB; renderers {renderers_warm:.0f} -> {renderers_end:.0f}")
     assert growth_mb < RSS_GROWTH_BOUND_MB, rss_curve
 
-    # Renderers: one per RPC thread at most (GL contexts are per thread), and no new ones late in the run.
-    assert renderers_end <= WORKERS + QUEUE + EXTRA_THREADS
-    late = [v[1] for k, v in samples.items() if k >= TOTAL_REQUESTS // 2]
-    assert max(late) == min(late), f"renderers still growing late in the run: {late}"
+    # Renderers: one per RPC thread at most (GL contexts are per thread). A pool thread that
+    # serves its first refinement late in the run adds one then, so the bound (not "no growth
+    # late") is the invariant: a leak would exceed it.
+    renderer_curve = [v[1] for _, v in sorted(samples.items())]
+    assert max(renderer_curve) <= WORKERS + QUEUE + EXTRA_THREADS, renderer_curve
     # Mesh cache: every mesh loaded once (at warm-up), nothing reloaded or accumulated.
     assert metrics.value("gmflow_mesh_cache_misses_total") == 6
     assert cache_end == cache_warm
