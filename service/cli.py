@@ -59,8 +59,14 @@ def _cmd_refine(args: argparse.Namespace) -> int:
     data = Path(args.image).read_bytes()
     K = np.array([[args.fx, 0, args.cx], [0, args.fy, args.cy], [0, 0, 1.0]])
     pose0 = _load_pose(args.pose)
+    import grpc  # noqa: PLC0415
+
     with _client(args) as client:
-        result = client.refine_pose(data, K, args.object, pose0, iterations=args.iterations, return_trace=args.trace)
+        try:
+            result = client.refine_pose(data, K, args.object, pose0, iterations=args.iterations, return_trace=args.trace)
+        except grpc.RpcError as err:
+            print(f"{err.code().name}: {err.details()}", file=sys.stderr)
+            return 1
         out = {"object_id": args.object, "pose": _pose_json(result.pose), "score": result.score,
                "iterations": result.iterations_run, "timings_ms": result.timings, "request_id": result.request_id}
         if args.trace:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import logging
 import signal
 import threading
+import time
 from concurrent import futures
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -56,7 +57,14 @@ class ServerHandle:
         grace = self.config.grace_s if grace_s is None else grace_s
         self.health.enter_graceful_shutdown()
         self.admission.close()
-        self.server.stop(grace).wait(grace + 1)
+        # Drain through admission first: while admitted calls finish, the transport stays up
+        # and new calls get UNAVAILABLE ("shutting down") from the servicer.  Stopping the
+        # gRPC server at once would cancel calls that arrive meanwhile (CANCELLED, not a
+        # retryable refusal).
+        t0 = time.monotonic()
+        self.admission.wait_idle(grace)
+        remaining = max(grace - (time.monotonic() - t0), 0.5)
+        self.server.stop(remaining).wait(remaining + 1)
         if self._metrics_server is not None:
             self._metrics_server.shutdown()
         if self.renderers is not None:

@@ -8,7 +8,6 @@ each completes, and new ones are refused up front with UNAVAILABLE."""
 from __future__ import annotations
 
 import signal
-import statistics
 import threading
 import time
 from dataclasses import dataclass
@@ -42,6 +41,7 @@ class Call:
     end: float
     code: grpc.StatusCode
     details: str
+    compute_s: float = 0.0  # OK calls: server time outside the admission queue (total - queue)
 
     @property
     def latency(self) -> float:
@@ -62,13 +62,14 @@ class ClosedLoop:
     def _client(self) -> None:
         while not self._stop.is_set():
             start = time.monotonic()
+            compute_s = 0.0
             try:
-                self.stub.RefinePose(self.request, timeout=DEADLINE_S)
-                code, details = OK, ""
+                timings = self.stub.RefinePose(self.request, timeout=DEADLINE_S).timings
+                code, details, compute_s = OK, "", (timings.total_ms - timings.queue_ms) / 1e3
             except grpc.RpcError as err:
                 code, details = err.code(), err.details() or ""
             with self._lock:
-                self.calls.append(Call(start, time.monotonic(), code, details))
+                self.calls.append(Call(start, time.monotonic(), code, details, compute_s))
             if code == UNAVAILABLE:
                 return
             if code == EXHAUSTED:
@@ -110,13 +111,6 @@ def test_burst_at_four_times_capacity(shipped_model_dir, scene):
     with ServerProcess(model=shipped_model_dir, workers=WORKERS, queue_size=QUEUE) as server:
         with server.channel() as channel:
             stub = pb_grpc.PoseRefinerStub(channel)
-            single = []
-            for _ in range(5):  # unloaded latency, the yardstick of the bound below
-                t0 = time.monotonic()
-                stub.RefinePose(request, timeout=DEADLINE_S)
-                single.append(time.monotonic() - t0)
-            unloaded = statistics.median(single)
-
             load = ClosedLoop(stub, request, CONCURRENCY).start()
             peak_in_flight = peak_queued = 0.0
             end = time.monotonic() + BURST_S
@@ -129,22 +123,26 @@ def test_burst_at_four_times_capacity(shipped_model_dir, scene):
             codes = {c.code for c in calls}
             assert codes <= {OK, EXHAUSTED}, {c.code.name: c.details for c in calls if c.code not in (OK, EXHAUSTED)}
             admitted = [c.latency for c in calls if c.code == OK]
+            compute = [c.compute_s for c in calls if c.code == OK]
             refused = [c for c in calls if c.code == EXHAUSTED]
             assert len(admitted) >= 5 and refused, f"{len(admitted)} admitted, {len(refused)} refused"
             assert max(c.latency for c in calls) < DEADLINE_S  # none ran past its deadline
             assert peak_in_flight <= WORKERS and peak_queued <= QUEUE
-            # An admitted call waits for at most the queue ahead of it: p99 is a few service
-            # times (CAPACITY of them, with slack for the load generator sharing the CPU), not
-            # the whole burst.
+            # An admitted call waits for at most the calls ahead of it (one running, QUEUE - 1
+            # queued), so its latency is at most CAPACITY service times, whatever the offered
+            # load; an unbounded queue would make it grow with CONCURRENCY.  Service time is
+            # measured under the same load (the load generator shares the CPU), with one
+            # service time and 0.2 s for transport and thread wake-ups as slack.
             p99 = float(np.percentile(admitted, 99))
-            bound = 2.5 * (CAPACITY + 1) * unloaded
-            assert p99 < bound, f"p99 {p99:.3f} s vs bound {bound:.3f} s (unloaded {unloaded:.3f} s)"
+            service = float(np.percentile(compute, 99))
+            bound = (CAPACITY + 1) * service + 0.2
+            assert p99 < bound, f"p99 {p99:.3f} s vs bound {bound:.3f} s (service p99 {service:.3f} s)"
             # Refused by admission, or by gRPC's own concurrency backstop (same code).
             by_admission = [c for c in refused if "capacity" in c.details]
             assert all(c in by_admission or "Concurrent RPC limit" in c.details for c in refused), \
                 {c.details for c in refused}
             print(f"\nburst: {len(calls)} calls, {len(admitted)} OK, {len(refused)} RESOURCE_EXHAUSTED, "
-                  f"p50 {np.median(admitted):.3f} s, p99 {p99:.3f} s, unloaded {unloaded:.3f} s")
+                  f"p50 {np.median(admitted):.3f} s, p99 {p99:.3f} s (bound {bound:.3f} s), service p99 {service:.3f} s")
 
             # Healthy afterwards: nothing stuck in admission, health SERVING, calls served.
             wait_until(lambda: _admission_gauges(server) == (0.0, 0.0), 30, "admission to drain")

@@ -61,6 +61,7 @@ def test_refinement_reduces_add_on_most_scenes(stub, scenes, demo_catalog):
         after.append(err1)
         improved += err1 < err0 - MIN_GAIN_M
     summary = f"ADD(-S) mm before {np.round(1e3 * np.array(before), 1)}, after {np.round(1e3 * np.array(after), 1)}"
+    print(f"\n{improved}/{total} improved; {summary}")
     assert improved >= 0.8 * total, f"only {improved}/{total} improved; {summary}"
     assert np.median(after) < np.median(before), summary
 
