@@ -34,6 +34,9 @@ SERVICE_NAME = refiner_pb2.DESCRIPTOR.services_by_name["PoseRefiner"].full_name
 EXTRA_THREADS = 8  # beyond workers + queue: health checks, ListObjects, reflection stay answerable
 
 
+SHUTDOWN_LINGER_S = 0.5  # after the drain, keep refusing with UNAVAILABLE this long
+
+
 @dataclass
 class ServerHandle:
     server: grpc.Server
@@ -63,6 +66,9 @@ class ServerHandle:
         # retryable refusal).
         t0 = time.monotonic()
         self.admission.wait_idle(grace)
+        # Linger briefly so that clients backing off from RESOURCE_EXHAUSTED hear UNAVAILABLE
+        # before the transport goes away.
+        time.sleep(min(SHUTDOWN_LINGER_S, max(grace - (time.monotonic() - t0), 0.0)))
         remaining = max(grace - (time.monotonic() - t0), 0.5)
         self.server.stop(remaining).wait(remaining + 1)
         if self._metrics_server is not None:

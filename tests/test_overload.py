@@ -32,6 +32,7 @@ GRACE_S = 30.0  # ample for the admitted work; the server exits as soon as it is
 OK, EXHAUSTED, UNAVAILABLE = grpc.StatusCode.OK, grpc.StatusCode.RESOURCE_EXHAUSTED, grpc.StatusCode.UNAVAILABLE
 # UNAVAILABLE messages of calls refused before any work: admission closed, the listener closed,
 # or the transport refusing a new stream after GOAWAY.
+CANCELLED = grpc.StatusCode.CANCELLED
 REFUSED_UP_FRONT = ("shutting down", "failed to connect", "Connection refused", "GOAWAY")
 
 
@@ -171,6 +172,11 @@ def test_sigterm_under_load_loses_no_admitted_call(shipped_model_dir, scene):
     assert exit_code == 0, log[-2000:]
     assert t_exit - t_signal < GRACE_S + 2.0
     for c in calls:
+        if c.code == CANCELLED:
+            # the transport's own refusal of a call that reached it as it closed: sent after
+            # SIGTERM and never admitted (no compute), so nothing admitted was lost
+            assert c.start > t_signal and c.compute_s == 0.0 and c.end - c.start < 0.5, c
+            continue
         assert c.code in (OK, EXHAUSTED, UNAVAILABLE), f"{c.code.name}: {c.details}"
         if c.code == UNAVAILABLE:  # refused before any work, never dropped half-way
             assert any(s in c.details for s in REFUSED_UP_FRONT), c.details
