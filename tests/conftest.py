@@ -5,8 +5,15 @@ from __future__ import annotations
 import os
 
 import pytest
+from hypothesis import settings
 
 from tests.support import DEMO_OBJECTS, ServerProcess, model_dir
+
+# Reproducible property tests in CI: the same examples every run (a found failure is fixed,
+# not re-rolled); HYPOTHESIS_PROFILE=explore draws fresh ones.
+settings.register_profile("ci", derandomize=True, deadline=None)
+settings.register_profile("explore", deadline=None)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 # Headless OpenGL for every test process (the service sets the same default lazily).
 os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")

@@ -69,9 +69,10 @@ def test_pose_to_flow_agrees(pose0, pose, K, seed):
     points = geo.backproject_depth(depth, K, pose0)
     expected = geo.pose_to_flow(points, mask, K, pose)
     actual = tg.pose_to_flow(t32(points), torch.from_numpy(mask)[None], t32(K), t32(pose))[0].numpy()
-    # float32 projection: the error is relative to the projected pixel coordinates (u + flow)
+    # float32 projection: the error is relative to the projected pixel coordinates (u + flow);
+    # a few float32 ulps of the division by depth (hypothesis found 3.2e-5 px at scale 32 px)
     scale = SIZE + np.abs(expected).max()
-    np.testing.assert_allclose(actual, expected, atol=1e-6 * scale)
+    np.testing.assert_allclose(actual, expected, atol=4e-6 * scale)
 
 
 @EXAMPLES
