@@ -118,6 +118,25 @@ class ServerProcess:
     def log(self) -> str:
         return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
 
+    def run_until_exit(self, service: str = "", timeout_s: float = 60.0) -> tuple[int, list[int | str], str]:
+        """For servers that must fail to start: poll health until the process exits.
+
+        Returns (exit code, every health answer seen — a status or an error code name, the log)."""
+        seen: list[int | str] = []
+        try:
+            self.start(wait_serving=False)
+            while self.proc.poll() is None:
+                try:
+                    seen.append(self.health(service, timeout_s=1))
+                except grpc.RpcError as err:
+                    seen.append(err.code().name)
+                time.sleep(0.05)
+            exit_code = self.proc.wait(timeout_s)
+            log = self.log()
+        finally:
+            self.stop()
+        return exit_code, seen, log
+
     def signal(self, signum: int = signal.SIGTERM) -> None:
         assert self.proc is not None
         self.proc.send_signal(signum)

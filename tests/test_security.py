@@ -7,7 +7,6 @@ from __future__ import annotations
 import json
 import shutil
 import struct
-import time
 import zlib
 from pathlib import Path
 
@@ -116,19 +115,7 @@ def test_catalog_refuses_object_ids_that_are_not_bop_integers(tmp_path, object_i
 
 def test_server_with_an_escaping_mesh_fails_cleanly(shipped_model_dir, objects_with_escaping_mesh):
     proc = ServerProcess(model=shipped_model_dir, objects=objects_with_escaping_mesh, workers=1)
-    statuses = []
-    try:
-        proc.start(wait_serving=False)
-        while proc.proc.poll() is None:
-            try:
-                statuses.append(proc.health(timeout_s=1))
-            except grpc.RpcError:
-                pass
-            time.sleep(0.05)
-        exit_code = proc.proc.wait(60)
-        log = proc.log()
-    finally:
-        proc.stop()
+    exit_code, statuses, log = proc.run_until_exit()
     assert exit_code != 0
     assert health_pb2.HealthCheckResponse.SERVING not in statuses
     assert "outside" in log and "secret.ply" in log

@@ -13,17 +13,11 @@ from gmflow.v1 import refiner_pb2 as pb
 from gmflow.v1 import refiner_pb2_grpc as pb_grpc
 from service import __version__
 from service.client import camera_message, image_message, pose_array, pose_message
-from tests.support import ServerProcess, encode_image, make_scenes, pose_error, refine_request
+from tests.support import encode_image, make_scenes, pose_error, refine_request
 
 NUM_SCENES = 20
 TIMEOUT_S = 30.0
 MIN_GAIN_M = 1e-4  # an improvement is at least 0.1 mm of ADD, not float noise
-
-
-@pytest.fixture(scope="module")
-def server(shipped_model_dir):
-    with ServerProcess(model=shipped_model_dir, workers=2) as proc:
-        yield proc
 
 
 @pytest.fixture(scope="module")

@@ -137,19 +137,7 @@ def test_unverifiable_model_makes_the_server_fail_cleanly(shipped_model_dir, tmp
     shutil.copytree(shipped_model_dir, model)
     tamper(model)
     proc = ServerProcess(model=model, workers=1)
-    seen: list[int | str] = []
-    try:
-        proc.start(wait_serving=False)
-        while proc.proc.poll() is None:
-            try:
-                seen.append(proc.health(SERVICE, timeout_s=1))
-            except grpc.RpcError as err:
-                seen.append(err.code().name)
-            time.sleep(0.05)
-        exit_code = proc.proc.wait(60)
-        log = proc.log()
-    finally:
-        proc.stop()
+    exit_code, seen, log = proc.run_until_exit(SERVICE)
     assert exit_code != 0
     assert SERVING not in seen
     assert all(text in log for text in logged), log[-2000:]
