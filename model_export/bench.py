@@ -229,8 +229,7 @@ def stage_functions(pipeline, torch_side: TorchRefiner, case: Case) -> dict[str,
 
     def numpy_projection():
         pose = geo.apply_pose_update(pose0, step_out["rot6d"][0], step_out["trans_update"][0], prep.K_crop)
-        dense = geo.pose_to_flow(prep.points_obj, prep.mask, prep.K_crop, pose)
-        return geo.downsample_flow(dense, prep.mask, model.spec.flow_stride)
+        return prep.projector.coarse_flow(pose)
 
     t_K = torch.from_numpy(prep.K_crop).float()[None]
     t_pose0 = torch.from_numpy(pose0).float()[None]

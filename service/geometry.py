@@ -206,6 +206,42 @@ def downsample_flow(flow: np.ndarray, mask: np.ndarray, stride: int = FLOW_STRID
     return coarse.astype(np.float32), count > 0
 
 
+class CoarseFlowProjector:
+    """``downsample_flow(pose_to_flow(points, mask, K, pose), mask, stride)`` for many poses of
+    one render, computed on the masked pixels only.
+
+    The serving loop projects the same render points once per iteration; keeping the masked
+    points, their pixel positions and their coarse cell (all fixed per request) turns each
+    projection into one 3x4 transform of M points and two ``bincount`` sums (~0.15 ms for a
+    128x128 crop instead of ~1.4 ms over every pixel of the dense map).
+    """
+
+    def __init__(self, points_obj: np.ndarray, mask: np.ndarray, K: np.ndarray, stride: int = FLOW_STRIDE) -> None:
+        h, w = mask.shape
+        rows, cols = np.nonzero(mask)
+        self.points = points_obj[rows, cols]  # (M, 3) object frame
+        self.pixels = np.stack([cols, rows], axis=-1).astype(np.float64)  # (M, 2) = (u, v)
+        self.K = K
+        self.stride = stride
+        self.grid_shape = (h // stride, w // stride)
+        self.cell = (rows // stride) * self.grid_shape[1] + cols // stride  # (M,) flat coarse index
+        self.count = np.bincount(self.cell, minlength=self.grid_shape[0] * self.grid_shape[1])
+        self.coarse_mask = (self.count > 0).reshape(self.grid_shape)
+
+    def coarse_flow(self, pose: np.ndarray) -> np.ndarray:
+        """(H/s, W/s, 2) float32 mean pose-induced flow per coarse cell, in coarse pixels (0 in
+        cells without rendered pixels)."""
+        P = self.K @ pose[:3, :]  # (3, 4): object frame -> homogeneous crop pixels
+        uvw = self.points @ P[:, :3].T + P[:, 3]
+        z = np.where(np.abs(uvw[:, 2]) < 1e-9, 1e-9, uvw[:, 2])
+        flow = uvw[:, :2] / z[:, None] - self.pixels  # (M, 2) crop pixels
+        cells = self.count.size
+        total = np.stack([np.bincount(self.cell, weights=flow[:, 0], minlength=cells),
+                          np.bincount(self.cell, weights=flow[:, 1], minlength=cells)], axis=-1)
+        coarse = total / np.maximum(self.count, 1)[:, None] / self.stride
+        return coarse.reshape(*self.grid_shape, 2).astype(np.float32)
+
+
 # ----------------------------------------------------------------------------- pose update
 
 

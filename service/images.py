@@ -49,10 +49,11 @@ def decode_encoded(data: bytes, max_pixels: int, field: str = "image.encoded") -
     except (ValueError, struct.error) as exc:
         raise InvalidArgument(field, f"cannot read the image header ({exc})") from None
     _check_size(width, height, max_pixels, field)
-    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    # IMREAD_COLOR_RGB (OpenCV >= 4.10) decodes straight to RGB: no second pass over the image
+    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR_RGB)
     if img is None or img.shape[0] != height or img.shape[1] != width:
         raise InvalidArgument(field, f"{fmt.upper()} data is corrupt or truncated")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return img
 
 
 def decode_raw(width: int, height: int, rgb8: bytes, max_pixels: int, field: str = "image.raw") -> np.ndarray:

@@ -72,10 +72,12 @@ class PreparedObject:
     render_geometry: np.ndarray  # (2, S, S)
     points_obj: np.ndarray  # (S, S, 3) object-frame points of the render
     mask: np.ndarray  # (S, S) bool
+    projector: geo.CoarseFlowProjector  # pose -> coarse pose-induced flow of this render
 
 
 def prepare_rendered(target: RefineTarget, K_crop: np.ndarray, target_crop: np.ndarray, render_rgb: np.ndarray,
-                     render_depth: np.ndarray, field_prefix: str = "initial_pose") -> PreparedObject:
+                     render_depth: np.ndarray, field_prefix: str = "initial_pose",
+                     flow_stride: int = geo.FLOW_STRIDE) -> PreparedObject:
     """The per-request geometry from a crop and its render at the initial pose (depth in metres,
     0 off the object): the encoder's geometry input and the object-frame points that the
     pose-to-flow projection moves each iteration."""
@@ -85,7 +87,8 @@ def prepare_rendered(target: RefineTarget, K_crop: np.ndarray, target_crop: np.n
     pose0 = target.initial_pose
     geometry = geo.source_geometry(render_depth, K_crop, float(pose0[2, 3]))
     points = geo.backproject_depth(render_depth, K_crop, pose0)
-    return PreparedObject(target, K_crop, target_crop, render_rgb, geometry, points, mask)
+    projector = geo.CoarseFlowProjector(points, mask, K_crop, flow_stride)
+    return PreparedObject(target, K_crop, target_crop, render_rgb, geometry, points, mask, projector)
 
 
 class RefinementPipeline:
@@ -113,7 +116,8 @@ class RefinementPipeline:
             rendered = self.renderers.get().render([SceneItem(target.object_id, obj.mesh, pose0)], crop.K_crop,
                                                    self.size, self.size, lighting=FIXED_LIGHTING)
         with times.stage("project"):
-            return prepare_rendered(target, crop.K_crop, target_crop, rendered.rgb, rendered.depth, field_prefix)
+            return prepare_rendered(target, crop.K_crop, target_crop, rendered.rgb, rendered.depth, field_prefix,
+                                    self.model.spec.flow_stride)
 
     def refine(
         self,
@@ -159,7 +163,8 @@ class RefinementPipeline:
         poses = [p.target.initial_pose.copy() for p in prepared]
         traces: list[list[np.ndarray]] = [[] for _ in prepared]
         flow_inter = flow
-        for _ in range(iterations):
+        pose_flows: list[np.ndarray | None] = [None] * b  # coarse flow induced by the current pose
+        for k in range(iterations):
             check()
             with times.stage("step"):
                 out = self.model.run_step(state, flow)
@@ -171,18 +176,16 @@ class RefinementPipeline:
                     poses[i] = geo.apply_pose_update(poses[i], out["rot6d"][i], out["trans_update"][i], p.K_crop)
                     if return_trace:
                         traces[i].append(poses[i].copy())
-                    if self.model.spec.shape_constraint:
-                        dense = geo.pose_to_flow(p.points_obj, p.mask, p.K_crop, poses[i])
-                        coarse, _ = geo.downsample_flow(dense, p.mask, self.model.spec.flow_stride)
-                        next_flow[i] = coarse.transpose(2, 0, 1)
-                    else:
-                        next_flow[i] = flow_inter[i]
+                    if self.model.spec.shape_constraint or k == iterations - 1:
+                        # (after the last step this is the score's reference, not a query)
+                        pose_flows[i] = p.projector.coarse_flow(poses[i])
+                    next_flow[i] = pose_flows[i].transpose(2, 0, 1) if self.model.spec.shape_constraint else flow_inter[i]
                 flow = next_flow
         with times.stage("score"):
             results = []
             for i, p in enumerate(prepared):
-                consistency = (flow_consistency(p, poses[i], flow_inter[i], self.model.spec.flow_stride)
-                               if iterations else float("nan"))
+                consistency = (coarse_flow_consistency(flow_inter[i], pose_flows[i], p.projector.coarse_mask,
+                                                       p.projector.stride) if iterations else float("nan"))
                 score = score_from_consistency(consistency)
                 results.append(RefinementResult(p.target.object_id, poses[i], traces[i], score, consistency))
         return results, times, iterations
@@ -195,10 +198,16 @@ def flow_consistency(p: PreparedObject, pose: np.ndarray, flow_inter: np.ndarray
     cells: its own estimate of where each render pixel is in the target.  The refined pose's
     induced flow is where the rigid object puts it.  When the refinement converged on the
     object they agree; when it failed (wrong object, heavy clutter, lost track) they do not."""
-    dense = geo.pose_to_flow(p.points_obj, p.mask, p.K_crop, pose)
-    coarse, cmask = geo.downsample_flow(dense, p.mask, stride)
-    diff = np.linalg.norm(flow_inter.transpose(1, 2, 0) - coarse, axis=-1) * stride
-    return float(diff[cmask].mean()) if cmask.any() else float("inf")
+    projector = p.projector if p.projector.stride == stride else geo.CoarseFlowProjector(p.points_obj, p.mask,
+                                                                                          p.K_crop, stride)
+    return coarse_flow_consistency(flow_inter, projector.coarse_flow(pose), projector.coarse_mask, stride)
+
+
+def coarse_flow_consistency(flow_inter: np.ndarray, pose_flow: np.ndarray, coarse_mask: np.ndarray,
+                            stride: int) -> float:
+    """:func:`flow_consistency` from the pose-induced coarse flow (S/s, S/s, 2) already computed."""
+    diff = np.linalg.norm(flow_inter.transpose(1, 2, 0) - pose_flow, axis=-1) * stride
+    return float(diff[coarse_mask].mean()) if coarse_mask.any() else float("inf")
 
 
 def score_from_consistency(consistency_px: float) -> float:

@@ -338,6 +338,26 @@ def test_downsample_flow_batches_like_single_items() -> None:
         np.testing.assert_array_equal(coarse_mask[i], single_mask)
 
 
+@pytest.mark.parametrize("stride", [8, 4])
+def test_coarse_flow_projector_equals_the_dense_projection_downsampled(renderer: Renderer, demo_catalog,
+                                                                       stride: int) -> None:
+    """The serving loop's sparse projector gives the same coarse flow and coarse mask as
+    pose_to_flow followed by downsample_flow, for poses near and far from the rendered one."""
+    obj = demo_catalog.get("2")
+    pose0 = geo.make_pose(geo.euler_to_matrix(np.radians([-20.0, 40.0, 15.0])), [0.01, -0.02, 0.6])
+    rendered, points = _render_points(renderer, "demo-2", obj.mesh, pose0)
+    projector = geo.CoarseFlowProjector(points, rendered.mask, K_CROP, stride)
+    for angles, shift in (([0.0, 0.0, 0.0], [0.0, 0.0, 0.0]), ([3.0, -5.0, 8.0], [0.01, 0.005, -0.03]),
+                          ([25.0, 10.0, -30.0], [-0.04, 0.02, 0.1])):
+        pose = geo.make_pose(geo.euler_to_matrix(np.radians(angles)) @ pose0[:3, :3], pose0[:3, 3] + shift)
+        expected, expected_mask = geo.downsample_flow(geo.pose_to_flow(points, rendered.mask, K_CROP, pose),
+                                                      rendered.mask, stride)
+        actual = projector.coarse_flow(pose)
+        assert actual.shape == expected.shape and actual.dtype == np.float32
+        np.testing.assert_allclose(actual, expected, atol=1e-4)
+        np.testing.assert_array_equal(projector.coarse_mask, expected_mask)
+
+
 # ----------------------------------------------------------------------------- pose update
 
 IDENTITY_6D = np.array([1.0, 0.0, 0.0, 0.0, 1.0, 0.0])
