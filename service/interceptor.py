@@ -6,6 +6,8 @@ from __future__ import annotations
 import logging
 import time
 import uuid
+from contextlib import contextmanager
+from typing import Iterator
 
 import grpc
 
@@ -75,57 +77,51 @@ class ErrorMappingInterceptor(grpc.ServerInterceptor):
         # fault, so it becomes INVALID_ARGUMENT (and is counted in the metrics).
         deserialize = handler.request_deserializer or (lambda data: data)
 
-        if handler.unary_unary:
-            inner = handler.unary_unary
+        def parse_single(data, context):
+            """(request, t0) of a unary-request call; an unparsable request is answered here."""
+            try:
+                request = _parse(deserialize, data, "request")
+            except errors.InvalidArgument as exc:
+                fail(exc, context, begin(None))
+            return request, begin(request)
 
+        @contextmanager
+        def mapped(context, t0: float) -> Iterator[None]:
+            """Runs the handler body: domain errors and crashes become statuses, success is counted."""
+            try:
+                yield
+            except errors.RefinerError as exc:
+                fail(exc, context, t0)
+            except Exception as exc:  # noqa: BLE001 - mapped to INTERNAL, logged with traceback
+                if _is_abort(exc):
+                    raise
+                fail(exc, context, t0)
+            finish(t0, grpc.StatusCode.OK)
+
+        if handler.unary_unary:
             def unary_unary(data, context):
-                try:
-                    request = _parse(deserialize, data, "request")
-                except errors.InvalidArgument as exc:
-                    fail(exc, context, begin(None))
-                t0 = begin(request)
-                try:
-                    response = inner(request, context)
-                except errors.RefinerError as exc:
-                    fail(exc, context, t0)
-                except Exception as exc:  # noqa: BLE001 - mapped to INTERNAL, logged with traceback
-                    if _is_abort(exc):
-                        raise
-                    fail(exc, context, t0)
-                finish(t0, grpc.StatusCode.OK)
-                return response
+                request, t0 = parse_single(data, context)
+                with mapped(context, t0):
+                    return handler.unary_unary(request, context)
 
             return grpc.unary_unary_rpc_method_handler(unary_unary, None, handler.response_serializer)
 
-        def wrap_stream(inner, request_streaming: bool):
-            def stream(data, context):
-                if request_streaming:
-                    t0 = begin(None)
-                    request_or_iterator = (_parse(deserialize, item, f"message[{i}]") for i, item in enumerate(data))
-                else:
-                    try:
-                        request_or_iterator = _parse(deserialize, data, "request")
-                    except errors.InvalidArgument as exc:
-                        fail(exc, context, begin(None))
-                    t0 = begin(request_or_iterator)
-                try:
-                    yield from inner(request_or_iterator, context)
-                except errors.RefinerError as exc:
-                    fail(exc, context, t0)
-                except Exception as exc:  # noqa: BLE001
-                    if _is_abort(exc):
-                        raise
-                    fail(exc, context, t0)
-                finish(t0, grpc.StatusCode.OK)
-
-            return stream
-
         if handler.stream_stream:
-            return grpc.stream_stream_rpc_method_handler(wrap_stream(handler.stream_stream, True), None,
-                                                         handler.response_serializer)
+            def stream_stream(data, context):
+                t0 = begin(None)
+                requests = (_parse(deserialize, item, f"message[{i}]") for i, item in enumerate(data))
+                with mapped(context, t0):
+                    yield from handler.stream_stream(requests, context)
+
+            return grpc.stream_stream_rpc_method_handler(stream_stream, None, handler.response_serializer)
+
         if handler.unary_stream:
-            return grpc.unary_stream_rpc_method_handler(wrap_stream(handler.unary_stream, False), None,
-                                                        handler.response_serializer)
+            def unary_stream(data, context):
+                request, t0 = parse_single(data, context)
+                with mapped(context, t0):
+                    yield from handler.unary_stream(request, context)
+
+            return grpc.unary_stream_rpc_method_handler(unary_stream, None, handler.response_serializer)
         return handler  # stream-unary: none in this API
 
 
