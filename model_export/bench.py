@@ -121,9 +121,11 @@ def count_flops(fn: Callable[[], object]) -> int:
 
 @dataclass
 class Case:
-    """One generated scene, PNG-encoded, and the prepared crop of its object (batch 1)."""
+    """One generated scene, PNG-encoded (and as a JPEG, for its decode row), and the prepared
+    crop of its object (batch 1)."""
 
     png: bytes
+    jpeg: bytes
     K: np.ndarray
     target: object  # service.pipeline.RefineTarget
     prepared: object  # service.pipeline.PreparedObject
@@ -139,9 +141,12 @@ def make_case(pipeline, catalog, seed: int) -> Case:
     with Renderer(WIDTH, HEIGHT) as renderer:
         scene = make_scene(catalog, renderer, np.random.default_rng(seed))
     ok, buf = cv2.imencode(".png", cv2.cvtColor(scene.image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    ok_jpeg, jpeg = cv2.imencode(".jpg", cv2.cvtColor(scene.image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])
+    if not (ok and ok_jpeg):
+        raise RuntimeError("OpenCV could not encode the benchmark scene")
     target = RefineTarget(scene.object_ids[0], scene.poses_init[0])
     prepared = pipeline.prepare(scene.image, scene.K, target, StageTimes())
-    return Case(buf.tobytes(), scene.K, target, prepared)
+    return Case(buf.tobytes(), jpeg.tobytes(), scene.K, target, prepared)
 
 
 class TorchRefiner:
@@ -244,6 +249,7 @@ def stage_functions(pipeline, torch_side: TorchRefiner, case: Case) -> dict[str,
 
     return {
         "decode": {"shared": lambda: decode_encoded(case.png, MAX_IMAGE_PIXELS)},
+        "decode_jpeg": {"shared": lambda: decode_encoded(case.jpeg, MAX_IMAGE_PIXELS)},
         "crop": {"shared": crop},
         "render": {"shared": render},
         "encode": {"onnxruntime": lambda: model.encode(*enc_in), "pytorch": torch_encode},
@@ -299,7 +305,7 @@ def ort_profile(model_dir: Path, threads: int, feeds: dict[str, dict[str, np.nda
 # ----------------------------------------------------------------------------- report
 
 
-ROW_LABELS = {"decode": "decode (shared)", "crop": "crop (shared)", "render": "render (shared)", "encode": "encode",
+ROW_LABELS = {"decode": "decode PNG (shared)", "decode_jpeg": "decode JPEG q95 (shared)", "crop": "crop (shared)", "render": "render (shared)", "encode": "encode",
               "step": "step (one)", "projection": "projection"}
 
 

@@ -619,7 +619,8 @@ def table_runtime(bench: dict | None, reports: Sequence[dict]) -> str:
         stage_rows = []
         for key, row in bench["stages"].items():
             ort_row, pt_row = row.get("onnxruntime", row.get("shared")), row.get("pytorch", row.get("shared"))
-            stage_rows.append([key.replace("end_to_end_N", "end to end, N="), _fmt(ort_row["median_ms"], 2),
+            label = {"decode": "decode (PNG)", "decode_jpeg": "decode (JPEG q95)"}.get(key, key)
+            stage_rows.append([label.replace("end_to_end_N", "end to end, N="), _fmt(ort_row["median_ms"], 2),
                                _fmt(ort_row["p90_ms"], 2), _fmt(pt_row["median_ms"], 2), _fmt(pt_row["p90_ms"], 2)])
         lines += ["", f"Per stage ({bench['model']}, {bench['input_size']}x{bench['input_size']} crop, batch 1, "
                       f"{bench['threads']} threads, {bench['cpu']}; medians and p90 of {bench['repeats']} runs):", "",

@@ -135,3 +135,24 @@ def test_demo_starts_its_own_server(shipped_model_dir, tmp_path):
     report = parse_json_output(gmflow("demo", "--start-server", "--model", str(shipped_model_dir), "--seed", "2",
                                       "--overlay", str(overlay)))
     _check_demo_report(report, overlay)
+
+
+def test_bench_pipeline_reports_every_stage_for_both_runtimes(tmp_path: Path) -> None:
+    """``gmflow bench pipeline`` runs on the shipped model and writes every row it prints;
+    a smoke run (2 repeats): what it measures is checked, not how fast."""
+    out = tmp_path / "bench.json"
+    result = gmflow("bench", "pipeline", "--repeats", "2", "--warmup", "1", "--iterations", "1", "2",
+                    "--json", str(out), timeout_s=300)
+    assert result.returncode == 0, f"{result.stdout}\n{result.stderr[-3000:]}"
+    report = json.loads(out.read_text())
+    stages = report["stages"]
+    for shared in ("decode", "decode_jpeg", "crop", "render"):
+        assert stages[shared]["shared"]["median_ms"] > 0
+    for stage in ("encode", "step", "projection", "end_to_end_N1", "end_to_end_N2"):
+        for runtime in ("onnxruntime", "pytorch"):
+            assert stages[stage][runtime]["median_ms"] > 0 and stages[stage][runtime]["p90_ms"] > 0
+    # two steps cost more than one, end to end, in either runtime
+    assert stages["end_to_end_N2"]["onnxruntime"]["median_ms"] > stages["end_to_end_N1"]["onnxruntime"]["median_ms"]
+    assert report["compute"]["encoder"]["gflop"] > report["compute"]["step"]["gflop"] > 0
+    assert report["matmul_peak_gflops"] > 0 and not report["warnings"]
+    assert "end-to-end N=2" in result.stdout and "decode JPEG" in result.stdout
