@@ -39,12 +39,14 @@ import numpy as np
 from model_export.synth import SHARD_KEYS, SynthConfig, sample_initial_pose
 from service import geometry as geo
 from service.catalog import MM_TO_M, ObjectCatalog
+from service.metrics import symmetry_transforms
 from service.rendering import FIXED_LIGHTING, Renderer, SceneItem
 
 RGB_EXTENSIONS = (".png", ".jpg", ".jpeg")
 RESULTS_HEADER = ("scene_id", "im_id", "obj_id", "score", "R", "t", "time")
 # Extra shard keys that name the BOP instance of each sample (for writing results back).
 BOP_ID_KEYS = ("bop_scene_id", "bop_im_id", "bop_obj_id", "bop_gt_id")
+MAX_TRAINING_SYMMETRIES = 64  # per sample in BOP shards (4 KB), for the symmetry-aware loss
 
 
 class BopFormatError(ValueError):
@@ -300,6 +302,20 @@ def noisy_initial_poses(instances: Sequence[BopInstance], seed: int, cfg: SynthC
 # ----------------------------------------------------------------------------- samples
 
 
+def training_symmetries(info) -> np.ndarray:
+    """(MAX_TRAINING_SYMMETRIES, 4, 4) float32 symmetry transforms of a ``service.catalog.ObjectInfo``
+    for the training loss (``losses.nearest_symmetric_pose``): identity first, continuous
+    symmetries in 32 steps (11.25°, coarse enough for picking the nearest equivalent), evenly
+    thinned when discrete x continuous exceeds the maximum, padded with the identity."""
+    syms = symmetry_transforms(info.symmetries_discrete, info.symmetries_continuous, info.diameter,
+                               max_discretisation_step=np.pi / 32)
+    if len(syms) > MAX_TRAINING_SYMMETRIES:
+        syms = [syms[i] for i in np.linspace(0, len(syms) - 1, MAX_TRAINING_SYMMETRIES).round().astype(int)]
+    out = np.tile(np.eye(4, dtype=np.float32), (MAX_TRAINING_SYMMETRIES, 1, 1))
+    out[:len(syms)] = np.asarray(syms, dtype=np.float32)
+    return out
+
+
 def read_rgb(path: Path) -> np.ndarray:
     """(H, W, 3) uint8 RGB."""
     bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
@@ -332,6 +348,7 @@ def make_sample(instance: BopInstance, pose_init: np.ndarray, catalog: ObjectCat
         "pose_init": np.asarray(pose_init, dtype=np.float32),
         "pose_gt": instance.pose.astype(np.float32),
         "points": obj.points.astype(np.float32),
+        "symmetries": training_symmetries(obj.info),
         "diameter": np.float32(obj.info.diameter),
         "visib_fract": np.float32(instance.visib_fract),
         "shape_seed": np.int64(instance.obj_id),
@@ -353,7 +370,7 @@ def write_shards(dataset: BopDataset, instances: Sequence[BopInstance], poses_in
     Runs in this process (one GL context, no workers): a BOP test split has thousands of
     instances, not the tens of thousands synthetic training needs."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    keys = SHARD_KEYS + BOP_ID_KEYS + (("image",) if full_image else ())
+    keys = SHARD_KEYS + ("symmetries",) + BOP_ID_KEYS + (("image",) if full_image else ())
     paths = []
     renderer = Renderer(crop_size, crop_size)
     try:

@@ -9,6 +9,9 @@ import torch
 
 from model_export.synth import SHARD_KEYS
 
+# Keys some shard sets carry: BOP shards hold each object's symmetries (M, 4, 4) for the loss.
+OPTIONAL_KEYS = ("symmetries",)
+
 
 class ShardDataset:
     """All shards of a folder held in memory; ``refresh()`` picks up shards written since.
@@ -17,8 +20,10 @@ class ShardDataset:
     and rendering never competes with training for the two cores (shards are pre-generated).
     """
 
-    def __init__(self, folder: Path, keys: tuple[str, ...] = SHARD_KEYS, max_samples: int | None = None) -> None:
+    def __init__(self, folder: Path, keys: tuple[str, ...] = SHARD_KEYS, max_samples: int | None = None,
+                 optional_keys: tuple[str, ...] = OPTIONAL_KEYS) -> None:
         self.folder, self.keys, self.max_samples = Path(folder), keys, max_samples
+        self.optional_keys = optional_keys  # loaded when the folder's first shard has them
         self._loaded: set[str] = set()
         self.arrays: dict[str, np.ndarray] = {}
         self.refresh()
@@ -31,6 +36,13 @@ class ShardDataset:
                 break
             try:
                 with np.load(path) as shard:
+                    if not self._loaded:
+                        extra = tuple(k for k in self.optional_keys if k in shard.files and k not in self.keys)
+                        self.keys += extra
+                        parts.update({k: [] for k in extra})
+                    missing = [k for k in self.keys if k not in shard.files]
+                    if missing:
+                        raise KeyError(f"{path} lacks {missing}, which the folder's first shard has")
                     for k in self.keys:
                         parts[k].append(shard[k])
             except (OSError, ValueError, EOFError):  # a shard still being written

@@ -245,7 +245,7 @@ def test_sample_at_the_true_pose_renders_onto_the_visible_mask(dataset):
     with Renderer(CROP, CROP) as renderer:
         for inst in dataset.instances():
             sample = bop.make_sample(inst, inst.pose, dataset.catalog, renderer, crop_size=CROP)
-            assert set(sample) == set(SHARD_KEYS) | set(bop.BOP_ID_KEYS)
+            assert set(sample) == set(SHARD_KEYS) | {"symmetries"} | set(bop.BOP_ID_KEYS)
             assert sample["target"].shape == (CROP, CROP, 3) and sample["target"].dtype == np.uint8
             assert sample["source_depth"].shape == (CROP, CROP) and sample["points"].shape == (1000, 3)
             assert sample["diameter"] == pytest.approx(dataset.catalog.info(inst.object_id).diameter)
@@ -268,6 +268,9 @@ def test_shards_from_bop_are_read_by_the_trainer(dataset, tmp_path):
     batch = data.batch(np.arange(len(instances)))
     assert tuple(batch["target"].shape) == (len(instances), 3, CROP, CROP)
     np.testing.assert_allclose(batch["pose_init"].numpy(), np.stack(poses), atol=1e-6)
+    # the loss's symmetries travel with every sample (the demo objects have none: identity)
+    assert tuple(batch["symmetries"].shape) == (len(instances), bop.MAX_TRAINING_SYMMETRIES, 4, 4)
+    np.testing.assert_allclose(batch["symmetries"].numpy(), np.broadcast_to(np.eye(4), batch["symmetries"].shape))
     with np.load(paths[1]) as shard:
         assert shard["bop_gt_id"].tolist() == [i.gt_id for i in instances[3:]]
 

@@ -311,3 +311,30 @@ def test_gmc_global_vector_is_a_convex_combination_of_unit_rows(cfg, coarse):
     flat = c.reshape(BATCH, cfg.gmc_dim, -1)
     assert (g <= flat.max(dim=-1).values + 1e-6).all() and (g >= flat.min(dim=-1).values - 1e-6).all()
     assert torch.allclose(F.normalize(c, dim=1), c, atol=1e-6)  # C rows are unit vectors
+
+
+def test_sequence_loss_trains_towards_the_symmetric_copy_nearest_the_initial_pose(cfg, tiny_batch):
+    """With a ``symmetries`` key (BOP shards) the loss targets ``nearest_symmetric_pose``: identity
+    padding changes nothing, and an object whose flipped copy lies nearest the initial pose is
+    scored against that copy (pose and flow terms alike)."""
+    from model_export.losses import nearest_symmetric_pose
+
+    torch.manual_seed(3)
+    model = net.build_model(cfg)
+    b = dict(tiny_batch)
+    with torch.no_grad():
+        out = model(b["target"], b["source"], b["source_depth"], b["K_crop"], b["pose_init"], num_iterations=2)
+    plain = sequence_loss(out, b)[0]
+    n = len(b["diameter"])
+    padded = torch.eye(4).expand(n, 8, 4, 4).clone()
+    torch.testing.assert_close(sequence_loss(out, {**b, "symmetries": padded})[0], plain)
+
+    flip = torch.diag(torch.tensor([-1.0, -1.0, 1.0, 1.0]))
+    flipped_truth = b["pose_gt"] @ torch.linalg.inv(flip)  # the truth seen as the copy of pose_gt @ flip^-1
+    symmetries = padded.clone()
+    symmetries[:, 1] = flip
+    with_symmetry = {**b, "pose_gt": flipped_truth, "symmetries": symmetries}
+    chosen = nearest_symmetric_pose(b["pose_init"], flipped_truth, b["points"], symmetries)
+    torch.testing.assert_close(chosen, b["pose_gt"], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(sequence_loss(out, with_symmetry)[0], plain, atol=1e-4, rtol=1e-4)
+    assert sequence_loss(out, {**b, "pose_gt": flipped_truth})[0] > plain + 1.0  # without it: a far target
