@@ -106,7 +106,8 @@ def test_tracking_follows_the_motion_without_losing_the_object(stub, video, demo
     assert errors.max() < 0.3 * diameter, summary
 
 
-@pytest.mark.xfail(reason="the shipped model holds the track at ~0.2 d, not 0.1 d (issue 3: more training)",
+@pytest.mark.xfail(reason="the shipped model needs ~3 frames to bring the perturbed start under 0.1 d "
+                          "(measured 1.26, 1.28, 1.08 x the bar, then 0.75 ... 0.45 x): issue 3, more training",
                    strict=False)
 def test_tracking_keeps_the_error_low_frame_after_frame(stub, server, video, demo_catalog):
     diameter = demo_catalog.info(OBJECT_ID).diameter
