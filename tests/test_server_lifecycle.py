@@ -25,7 +25,8 @@ from tests.support import DEMO_OBJECTS, ServerProcess, make_scenes, refine_reque
 SERVING = health_pb2.HealthCheckResponse.SERVING
 NOT_SERVING = health_pb2.HealthCheckResponse.NOT_SERVING
 SERVICE = "gmflow.v1.PoseRefiner"
-LONG_ITERATIONS = 32  # a call long enough to still be running when the test acts on it
+LONG_ITERATIONS = 64  # a call long enough to still be running when the test acts on it (~0.2 s here)
+QUEUE_TEST_ITERATIONS = 256  # ~0.7 s: the queued call's 0.2 s deadline surely passes behind it
 GRACE_S = 30.0  # ample for the drained work (3 long calls); the server exits as soon as it is done
 TIMEOUT_S = 60.0
 
@@ -67,7 +68,8 @@ def scene(demo_catalog):
 @pytest.fixture(scope="module")
 def server(shipped_model_dir):
     """One worker, so a long call holds the only slot while the test queues another."""
-    with ServerProcess("--max-iterations", "64", model=shipped_model_dir, workers=1, queue_size=4) as proc:
+    with ServerProcess("--max-iterations", str(QUEUE_TEST_ITERATIONS), model=shipped_model_dir, workers=1,
+                       queue_size=4) as proc:
         yield proc
 
 
@@ -218,12 +220,12 @@ def test_too_short_deadline_is_deadline_exceeded_and_the_server_stays_healthy(se
 
 
 def test_deadline_passing_in_the_queue_is_deadline_exceeded(server, stub, scene):
-    long_call = stub.RefinePose.future(_long_request(scene), timeout=TIMEOUT_S)
+    long_call = stub.RefinePose.future(refine_request(scene, iterations=QUEUE_TEST_ITERATIONS), timeout=TIMEOUT_S)
     wait_until(lambda: _gauge(server, "gmflow_requests_in_flight") == 1, 30, "the long call running")
     with pytest.raises(grpc.RpcError) as err:
         stub.RefinePose(refine_request(scene), timeout=0.2)
     assert err.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
-    assert long_call.result(timeout=TIMEOUT_S).iterations_run == LONG_ITERATIONS
+    assert long_call.result(timeout=TIMEOUT_S).iterations_run == QUEUE_TEST_ITERATIONS
     _assert_healthy(server, stub, scene)
 
 

@@ -106,9 +106,6 @@ def test_tracking_follows_the_motion_without_losing_the_object(stub, video, demo
     assert errors.max() < 0.3 * diameter, summary
 
 
-@pytest.mark.xfail(reason="the shipped model needs ~3 frames to bring the perturbed start under 0.1 d "
-                          "(measured 1.26, 1.28, 1.08 x the bar, then 0.75 ... 0.45 x): issue 3, more training",
-                   strict=False)
 def test_tracking_keeps_the_error_low_frame_after_frame(stub, server, video, demo_catalog):
     diameter = demo_catalog.info(OBJECT_ID).diameter
     before = scrape_metrics(server.metrics_url).value("grpc_server_handled_total", grpc_method="TrackPose",
