@@ -32,7 +32,8 @@ def shipped_model_dir():
 
 
 @pytest.fixture(scope="module")
-def server(shipped_model_dir):
-    """One real server subprocess per test module (plaintext, free ports)."""
-    with ServerProcess(model=shipped_model_dir) as proc:
+def server(request, shipped_model_dir):
+    """One real server subprocess per test module (plaintext, free ports); a module sets
+    ``SERVER_WORKERS`` for another worker count (modules needing other flags define their own)."""
+    with ServerProcess(model=shipped_model_dir, workers=getattr(request.module, "SERVER_WORKERS", 2)) as proc:
         yield proc

@@ -14,7 +14,9 @@ import pytest
 from gmflow.v1 import refiner_pb2 as pb
 from gmflow.v1 import refiner_pb2_grpc as pb_grpc
 from service.client import pose_array
-from tests.support import DEMO_OBJECTS, REPO_ROOT, ServerProcess, encode_image, make_scenes, refine_request
+from tests.support import DEMO_OBJECTS, REPO_ROOT, encode_image, make_scenes, refine_request
+
+SERVER_WORKERS = 1  # the conftest server fixture: one worker, calls run one at a time
 
 CLI_TIMEOUT_S = 180
 REFINED_COLOUR_RGB = (60, 255, 60)  # service.cli draws the refined outline in this colour
@@ -38,12 +40,6 @@ def read_rgb(path: Path) -> np.ndarray:
 
 def has_colour(image: np.ndarray, rgb: tuple[int, int, int], tolerance: int = 10) -> bool:
     return bool((np.abs(image.astype(int) - np.array(rgb)).max(axis=-1) <= tolerance).any())
-
-
-@pytest.fixture(scope="module")
-def server(shipped_model_dir):
-    with ServerProcess(model=shipped_model_dir, workers=1) as proc:
-        yield proc
 
 
 @pytest.fixture(scope="module")

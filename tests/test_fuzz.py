@@ -203,12 +203,6 @@ METHODS = {  # name -> request streaming
 
 
 @pytest.fixture(scope="module")
-def server(shipped_model_dir):
-    with ServerProcess(model=shipped_model_dir, workers=2) as proc:
-        yield proc
-
-
-@pytest.fixture(scope="module")
 def channel(server):
     with server.channel() as ch:
         yield ch

@@ -16,7 +16,9 @@ from service import geometry as geo
 from service.client import camera_message, image_message, pose_array, pose_message
 from service.rendering import Lighting, Renderer, SceneItem
 from service.scenes import FOCAL, HEIGHT, WIDTH, background, perturb, random_rotation
-from tests.support import ServerProcess, pose_error, scrape_metrics
+from tests.support import pose_error, scrape_metrics
+
+SERVER_WORKERS = 1  # the conftest server fixture: one worker, calls run one at a time
 
 OBJECT_ID = "2"
 NUM_FRAMES = 8
@@ -52,12 +54,6 @@ def make_video(catalog, seed: int = 5) -> Video:
             pose = geo.make_pose(step_rotation @ pose[:3, :3], pose[:3, 3] + STEP_TRANSLATION_M)
     initial = perturb(poses[0], rng, rot_sigma_deg=5.0, trans_sigma_m=(0.005, 0.005, 0.02))
     return Video(frames, poses, K, initial)
-
-
-@pytest.fixture(scope="module")
-def server(shipped_model_dir):
-    with ServerProcess(model=shipped_model_dir, workers=1) as proc:
-        yield proc
 
 
 @pytest.fixture(scope="module")
