@@ -13,23 +13,33 @@ from model_export.synth import SHARD_KEYS
 OPTIONAL_KEYS = ("symmetries",)
 
 
-class ShardDataset:
-    """All shards of a folder held in memory; ``refresh()`` picks up shards written since.
+def shard_folders(spec: str | Path) -> list[Path]:
+    """``"data/train,data/train-occluded"`` -> the folders, in order (a Path is one folder)."""
+    parts = [spec] if isinstance(spec, Path) else [s.strip() for s in str(spec).split(",") if s.strip()]
+    if not parts:
+        raise ValueError("no shard folder given")
+    return [Path(p) for p in parts]
 
-    Holding them in RAM is deliberate: a 128^2 sample is ~170 kB, so 30k samples fit in ~5 GB,
+
+class ShardDataset:
+    """All shards of one or more folders held in memory; ``refresh()`` picks up shards written
+    since.  Folders are given as a Path or a comma-separated string; samples of all of them are
+    drawn uniformly, so a folder's share of the batches is its share of the samples.
+
+    Holding them in RAM is deliberate: a 128^2 sample is ~170 kB, so 40k samples fit in ~7 GB,
     and rendering never competes with training for the two cores (shards are pre-generated).
     """
 
-    def __init__(self, folder: Path, keys: tuple[str, ...] = SHARD_KEYS, max_samples: int | None = None,
+    def __init__(self, folder: str | Path, keys: tuple[str, ...] = SHARD_KEYS, max_samples: int | None = None,
                  optional_keys: tuple[str, ...] = OPTIONAL_KEYS) -> None:
-        self.folder, self.keys, self.max_samples = Path(folder), keys, max_samples
+        self.folders, self.keys, self.max_samples = shard_folders(folder), keys, max_samples
         self.optional_keys = optional_keys  # loaded when the folder's first shard has them
         self._loaded: set[str] = set()
         self.arrays: dict[str, np.ndarray] = {}
         self.refresh()
 
     def refresh(self) -> int:
-        new = sorted(p for p in self.folder.glob("shard_*.npz") if p.name not in self._loaded)
+        new = [p for folder in self.folders for p in sorted(folder.glob("shard_*.npz")) if str(p) not in self._loaded]
         parts: dict[str, list[np.ndarray]] = {k: [self.arrays[k]] if k in self.arrays else [] for k in self.keys}
         for path in new:
             if self.max_samples is not None and len(self) >= self.max_samples:
@@ -47,7 +57,7 @@ class ShardDataset:
                         parts[k].append(shard[k])
             except (OSError, ValueError, EOFError):  # a shard still being written
                 continue
-            self._loaded.add(path.name)
+            self._loaded.add(str(path))
             self.arrays = {k: np.concatenate(v) for k, v in parts.items()}
             parts = {k: [self.arrays[k]] for k in self.keys}
         if self.max_samples is not None and len(self) > self.max_samples:

@@ -160,6 +160,8 @@ def ensure_set(folder: Path, cfg: SynthConfig, seed: int, num_samples: int, work
     config_path = folder / "config.json"
     if config_path.is_file():
         old = json.loads(config_path.read_text())
+        # generator fields added later default to what the older generator did
+        old["synth"] = {**_jsonable(asdict(SynthConfig())), **old.get("synth", {})}
         wanted = {"synth": _jsonable(asdict(cfg)), "seed": seed, "shard_size": shard_size, "full_image": True}
         differs = {k: (old.get(k), v) for k, v in wanted.items() if old.get(k) != v}
         if differs:

@@ -20,7 +20,7 @@ import argparse
 import json
 import multiprocessing as mp
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -44,6 +44,8 @@ class SynthConfig:
     rot_noise_max_deg: float = 45.0
     trans_noise_m: tuple[float, float, float] = (0.01, 0.01, 0.05)
     occluder_prob: float = 0.6
+    occluder_count: tuple[int, int] = (1, 3)  # [low, high) occluders in a scene that has them
+    occluder_spread: float = 0.35  # std of an occluder's offset from the object centre, in diameters
     min_visible: float = 0.2
     shape_offset: int = 0  # 0 = training shapes; HELD_OUT_SHAPE_OFFSET = benchmark shapes
     num_shapes: int = TRAIN_SHAPES
@@ -52,6 +54,16 @@ class SynthConfig:
 def synth_v1_config() -> SynthConfig:
     """The public benchmark: held-out shapes, fixed inference crop scale."""
     return SynthConfig(crop_scale=(1.2, 1.2), shape_offset=HELD_OUT_SHAPE_OFFSET, num_shapes=60)
+
+
+def occluded_train_config() -> SynthConfig:
+    """Training shapes, every scene occluded by 1-3 objects placed closer to the centre:
+    most visible fractions fall below 0.7 (the plain ``train`` split has only 11 % below 0.4)."""
+    return SynthConfig(occluder_prob=1.0, occluder_count=(1, 4), occluder_spread=0.25, min_visible=0.15)
+
+
+SPLITS = {"train": (SynthConfig, 0, False), "train-occluded": (occluded_train_config, 1, False),
+          "synth-v1": (synth_v1_config, 2024, True)}  # name -> (config builder, default seed, full image)
 
 
 def sample_initial_pose(pose_gt: np.ndarray, rng: np.random.Generator, cfg: SynthConfig) -> np.ndarray:
@@ -143,11 +155,11 @@ class SampleGenerator:
             pose_gt = make_pose(random_rotation(rng), centre)
             items = [SceneItem(shape_seed, mesh, pose_gt)]
             if rng.random() < cfg.occluder_prob:
-                for _ in range(int(rng.integers(1, 3))):
+                for _ in range(int(rng.integers(*cfg.occluder_count))):
                     occ_seed = int(rng.integers(0, 10_000_000))
                     occ_key = cfg.shape_offset + occ_seed % cfg.num_shapes
                     occ_mesh = self._shape(occ_key)[0]
-                    target = centre + rng.normal(scale=diameter * 0.35, size=3)
+                    target = centre + rng.normal(scale=diameter * cfg.occluder_spread, size=3)
                     frac = rng.uniform(0.55, 0.9)
                     items.append(SceneItem(occ_key, occ_mesh, make_pose(random_rotation(rng), target * frac)))
             obj_only = self.renderer.render(items[:1], K, depth_only=True)
@@ -252,18 +264,17 @@ def generate_shards(out_dir: Path, cfg: SynthConfig, seed: int, num_samples: int
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description="Render synthetic GMFlow training/benchmark shards.")
     parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--split", choices=["train", "synth-v1"], default="train")
+    parser.add_argument("--split", choices=sorted(SPLITS), default="train")
     parser.add_argument("--num-samples", type=int, default=20000)
     parser.add_argument("--shard-size", type=int, default=250)
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--seed", type=int, default=None, help="default: 0 for train, 2024 for synth-v1")
+    parser.add_argument("--seed", type=int, default=None,
+                        help="default: " + ", ".join(f"{seed} for {name}" for name, (_, seed, _) in SPLITS.items()))
     parser.add_argument("--crop-size", type=int, default=128)
     args = parser.parse_args(argv)
-    if args.split == "train":
-        cfg, seed, full = SynthConfig(crop_size=args.crop_size), 0 if args.seed is None else args.seed, False
-    else:
-        cfg, seed, full = synth_v1_config(), 2024 if args.seed is None else args.seed, True
-        cfg = SynthConfig(**{**asdict(cfg), "crop_size": args.crop_size})
+    build, default_seed, full = SPLITS[args.split]
+    cfg = replace(build(), crop_size=args.crop_size)
+    seed = default_seed if args.seed is None else args.seed
     t0 = time.time()
     generate_shards(args.out, cfg, seed, args.num_samples, args.shard_size, args.workers, full_image=full)
     print(f"wrote {args.num_samples} samples to {args.out} in {time.time() - t0:.0f} s")

@@ -28,7 +28,7 @@ from model_export.network import VARIANTS, GMFlow, GMFlowConfig, build_model
 
 @dataclass
 class TrainConfig:
-    data: str = "data/train"
+    data: str = "data/train"  # shard folder(s), comma-separated: "data/train,data/train-occluded"
     val: str = ""  # shard folder for the periodic validation (e.g. synth-v1); empty = none
     out: str = "runs/gmflow-small"
     variant: str = "gmflow-small"
@@ -148,7 +148,7 @@ def train(tc: TrainConfig) -> Path:
         model.load_state_dict(load_checkpoint(tc.init_from)["model"])
         print(f"initialised from {tc.init_from}")
     train_model = torch.nn.parallel.DistributedDataParallel(model) if distributed else model
-    data = ShardDataset(Path(tc.data))
+    data = ShardDataset(tc.data)
     val = ShardDataset(Path(tc.val), max_samples=tc.val_samples) if tc.val else None
     rng = np.random.default_rng([tc.seed, rank, step])
     gen = torch.Generator().manual_seed(tc.seed * 1000 + step + rank)

@@ -129,6 +129,19 @@ def test_a_set_made_with_other_settings_is_refused_before_generating(tiny_set, t
     assert not sweeps.shard_paths(folder)
 
 
+def test_a_set_written_before_a_generator_field_existed_is_still_accepted(tiny_set, tmp_path, crop_size) -> None:
+    """Sets generated before ``occluder_count``/``occluder_spread`` existed used their defaults,
+    so a config.json without them is the same set, not another one."""
+    folder = tmp_path / "old-set"
+    shutil.copytree(tiny_set, folder)
+    config = json.loads((folder / "config.json").read_text())
+    for key in ("occluder_count", "occluder_spread"):
+        del config["synth"][key]
+    (folder / "config.json").write_text(json.dumps(config))
+    cfg = replace(sweeps.occlusion_set_config(crop_size), num_shapes=3)
+    assert sweeps.ensure_set(folder, cfg, SEED, 6, workers=1, shard_size=3) == folder
+
+
 def test_noise_sets_scale_the_rejection_bound_with_sigma(crop_size) -> None:
     assert sweeps.noise_set_config(10, crop_size).rot_noise_max_deg == 30
     assert sweeps.noise_set_config(30, crop_size).rot_noise_max_deg == 90

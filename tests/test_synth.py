@@ -3,10 +3,12 @@ the service assume (crop around the initial pose, noise model, ground-truth flow
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
-from model_export.synth import NUM_POINTS, SHARD_KEYS, SampleGenerator, SynthConfig
+from model_export.synth import NUM_POINTS, SHARD_KEYS, SampleGenerator, SynthConfig, occluded_train_config
 from service import geometry as geo
 from service.rendering import SceneItem
 
@@ -112,3 +114,19 @@ def test_ground_truth_flow_carries_render_pixels_onto_the_true_silhouette(genera
         assert landing_on_truth(flow) > 0.99
         # the initial pose is off the truth: staying put (zero flow) misses the silhouette
         assert landing_on_truth(np.zeros_like(flow)) < 0.97
+
+
+def test_the_occluded_training_split_is_more_occluded(generator):
+    """``train-occluded`` puts 1-3 occluders near the centre of every scene: over the same 16
+    seeds its visible fractions are lower on average than the plain split's, never under its
+    floor, and most fall below 0.7."""
+    cfg = replace(occluded_train_config(), crop_size=CROP, num_shapes=3)
+    occluded_gen = SampleGenerator(cfg)
+    try:
+        visib = np.array([occluded_gen.generate(np.random.default_rng([6, 0, i]))["visib_fract"] for i in range(16)])
+    finally:
+        occluded_gen.close()
+    plain = np.array([generator.generate(np.random.default_rng([6, 0, i]))["visib_fract"] for i in range(16)])
+    assert np.all(visib >= cfg.min_visible) and np.all(visib <= 1.0)
+    assert visib.mean() < plain.mean()
+    assert (visib < 0.7).mean() > 0.5

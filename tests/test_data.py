@@ -1,0 +1,51 @@
+"""The trainer's shard reader: one or more folders, shards picked up as they are written."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from model_export.data import ShardDataset, shard_folders
+from model_export.synth import SHARD_KEYS
+
+
+def write_fake_shard(folder: Path, index: int, size: int, first_id: int) -> None:
+    """A shard with every key the reader expects; ``shape_seed`` numbers the samples."""
+    folder.mkdir(parents=True, exist_ok=True)
+    arrays = {k: np.zeros((size, 1), np.float32) for k in SHARD_KEYS}
+    arrays["target"] = arrays["source"] = np.zeros((size, 4, 4, 3), np.uint8)
+    arrays["diameter"] = np.ones(size, np.float32)
+    arrays["shape_seed"] = np.arange(first_id, first_id + size, dtype=np.int64)
+    np.savez(folder / f"shard_{index:05d}.npz", **arrays)
+
+
+def test_shard_folders_parses_a_comma_separated_list():
+    assert shard_folders("data/a, data/b,") == [Path("data/a"), Path("data/b")]
+    assert shard_folders(Path("x,y")) == [Path("x,y")]  # a Path is one folder, commas and all
+    with pytest.raises(ValueError, match="no shard folder"):
+        shard_folders(" , ")
+
+
+def test_two_folders_are_read_together_and_refresh_adds_new_shards(tmp_path):
+    a, b = tmp_path / "train", tmp_path / "train-occluded"
+    write_fake_shard(a, 0, 3, first_id=0)
+    write_fake_shard(b, 0, 2, first_id=100)
+    data = ShardDataset(f"{a},{b}")
+    assert len(data) == 5
+    assert sorted(data.arrays["shape_seed"].tolist()) == [0, 1, 2, 100, 101]
+
+    write_fake_shard(b, 1, 2, first_id=200)
+    assert data.refresh() == 7
+    assert data.refresh() == 7  # a shard is loaded once
+    batch = data.batch(np.arange(7))
+    assert batch["target"].shape == (7, 3, 4, 4)
+    assert sorted(batch["shape_seed"].tolist()) == [0, 1, 2, 100, 101, 200, 201]
+
+
+def test_same_named_shards_of_two_folders_are_both_loaded(tmp_path):
+    """Shards are told apart by path, not file name: every folder starts at shard_00000."""
+    write_fake_shard(tmp_path / "a", 0, 1, first_id=1)
+    write_fake_shard(tmp_path / "b", 0, 1, first_id=2)
+    assert len(ShardDataset(f"{tmp_path / 'a'},{tmp_path / 'b'}")) == 2
