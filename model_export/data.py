@@ -26,51 +26,56 @@ class ShardDataset:
     since.  Folders are given as a Path or a comma-separated string; samples of all of them are
     drawn uniformly, so a folder's share of the batches is its share of the samples.
 
-    Holding them in RAM is deliberate: a 128^2 sample is ~170 kB, so 40k samples fit in ~7 GB,
+    Holding them in RAM is deliberate: a 128^2 sample is ~170 kB, so 50k samples fit in ~8.5 GB,
     and rendering never competes with training for the two cores (shards are pre-generated).
+    Each shard stays its own chunk: loading or adding one never copies the others.
     """
 
     def __init__(self, folder: str | Path, keys: tuple[str, ...] = SHARD_KEYS, max_samples: int | None = None,
                  optional_keys: tuple[str, ...] = OPTIONAL_KEYS) -> None:
         self.folders, self.keys, self.max_samples = shard_folders(folder), keys, max_samples
-        self.optional_keys = optional_keys  # loaded when the folder's first shard has them
+        self.optional_keys = optional_keys  # loaded when the first shard read has them
         self._loaded: set[str] = set()
-        self.arrays: dict[str, np.ndarray] = {}
+        self._chunks: list[dict[str, np.ndarray]] = []
+        self._starts = np.zeros(1, dtype=np.int64)  # sample index where each chunk starts, then the total
         self.refresh()
 
     def refresh(self) -> int:
         new = [p for folder in self.folders for p in sorted(folder.glob("shard_*.npz")) if str(p) not in self._loaded]
-        parts: dict[str, list[np.ndarray]] = {k: [self.arrays[k]] if k in self.arrays else [] for k in self.keys}
         for path in new:
             if self.max_samples is not None and len(self) >= self.max_samples:
                 break
             try:
                 with np.load(path) as shard:
-                    if not self._loaded:
-                        extra = tuple(k for k in self.optional_keys if k in shard.files and k not in self.keys)
-                        self.keys += extra
-                        parts.update({k: [] for k in extra})
+                    if not self._chunks:
+                        self.keys += tuple(k for k in self.optional_keys if k in shard.files and k not in self.keys)
                     missing = [k for k in self.keys if k not in shard.files]
                     if missing:
-                        raise KeyError(f"{path} lacks {missing}, which the folder's first shard has")
-                    for k in self.keys:
-                        parts[k].append(shard[k])
+                        raise KeyError(f"{path} lacks {missing}, which the first shard read has")
+                    chunk = {k: shard[k] for k in self.keys}
             except (OSError, ValueError, EOFError):  # a shard still being written
                 continue
+            if self.max_samples is not None:
+                chunk = {k: v[: self.max_samples - len(self)] for k, v in chunk.items()}
             self._loaded.add(str(path))
-            self.arrays = {k: np.concatenate(v) for k, v in parts.items()}
-            parts = {k: [self.arrays[k]] for k in self.keys}
-        if self.max_samples is not None and len(self) > self.max_samples:
-            self.arrays = {k: v[: self.max_samples] for k, v in self.arrays.items()}
+            self._chunks.append(chunk)
+            self._starts = np.append(self._starts, self._starts[-1] + len(chunk["diameter"]))
         return len(self)
 
     def __len__(self) -> int:
-        return 0 if not self.arrays else len(self.arrays["diameter"])
+        return int(self._starts[-1])
+
+    def column(self, key: str) -> np.ndarray:
+        """One key of every sample, in load order (a copy)."""
+        return np.concatenate([c[key] for c in self._chunks])
 
     def batch(self, indices: np.ndarray) -> dict[str, torch.Tensor]:
+        indices = np.asarray(indices, dtype=np.int64)
+        chunk_of = np.searchsorted(self._starts, indices, side="right") - 1
+        local = indices - self._starts[chunk_of]
         out = {}
         for k in self.keys:
-            a = self.arrays[k][indices]
+            a = np.stack([self._chunks[c][k][i] for c, i in zip(chunk_of, local)])
             if k in ("target", "source"):
                 out[k] = torch.from_numpy(a).permute(0, 3, 1, 2).float()  # (B, 3, S, S) in [0, 255]
             else:

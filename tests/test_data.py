@@ -34,7 +34,7 @@ def test_two_folders_are_read_together_and_refresh_adds_new_shards(tmp_path):
     write_fake_shard(b, 0, 2, first_id=100)
     data = ShardDataset(f"{a},{b}")
     assert len(data) == 5
-    assert sorted(data.arrays["shape_seed"].tolist()) == [0, 1, 2, 100, 101]
+    assert sorted(data.column("shape_seed").tolist()) == [0, 1, 2, 100, 101]
 
     write_fake_shard(b, 1, 2, first_id=200)
     assert data.refresh() == 7
@@ -49,3 +49,12 @@ def test_same_named_shards_of_two_folders_are_both_loaded(tmp_path):
     write_fake_shard(tmp_path / "a", 0, 1, first_id=1)
     write_fake_shard(tmp_path / "b", 0, 1, first_id=2)
     assert len(ShardDataset(f"{tmp_path / 'a'},{tmp_path / 'b'}")) == 2
+
+
+def test_max_samples_cuts_inside_a_shard_and_batches_keep_the_order_asked(tmp_path):
+    write_fake_shard(tmp_path / "a", 0, 3, first_id=0)
+    write_fake_shard(tmp_path / "a", 1, 3, first_id=3)
+    data = ShardDataset(tmp_path / "a", max_samples=4)
+    assert len(data) == 4
+    assert data.column("shape_seed").tolist() == [0, 1, 2, 3]
+    assert data.batch(np.array([3, 0, 2, 3]))["shape_seed"].tolist() == [3, 0, 2, 3]
