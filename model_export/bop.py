@@ -10,6 +10,7 @@ Layout read (https://github.com/thodan/bop_toolkit/blob/master/docs/bop_datasets
                                  /scene_gt.json                   {im_id: [{obj_id, cam_R_m2c: [9], cam_t_m2c: [3] mm}]}
                                  /scene_gt_info.json              {im_id: [{bbox_obj, bbox_visib, visib_fract, ...}]}
                                  /rgb/{im_id:06d}.png|.jpg
+                                 /depth/{im_id:06d}.png           (optional; uint16 x depth_scale mm)
                                  /mask_visib/{im_id:06d}_{gt_id:06d}.png
 
 Millimetres are converted to metres once, here, at the edge (the project's convention); the
@@ -36,7 +37,7 @@ from typing import Iterable, Iterator, Sequence
 import cv2
 import numpy as np
 
-from model_export.synth import SHARD_KEYS, SynthConfig, sample_initial_pose
+from model_export.synth import SCENE_DEPTH_KEY, SHARD_KEYS, SynthConfig, encode_scene_depth, sample_initial_pose
 from service import geometry as geo
 from service.catalog import MM_TO_M, ObjectCatalog
 from service.metrics import symmetry_transforms
@@ -76,6 +77,8 @@ class BopInstance:
     bbox_visib: tuple[int, int, int, int]
     rgb_path: Path
     mask_visib_path: Path
+    depth_path: Path | None = None  # None: the image has no depth (no VSD then)
+    depth_scale_mm: float = 1.0  # scene_camera.json's depth_scale: mm per depth unit
 
     @property
     def object_id(self) -> str:
@@ -173,6 +176,7 @@ class BopDataset:
                 raise BopFormatError(f"{scene_dir / 'scene_gt_info.json'}: image {im_id} has {len(image_infos)} "
                                      f"entries for {len(gts[im_key])} ground-truth instances")
             rgb_path = self._rgb_path(scene_dir, im_id)
+            depth_path = scene_dir / "depth" / f"{im_id:06d}.png"
             for gt_id, (gt, info) in enumerate(zip(gts[im_key], image_infos)):
                 yield BopInstance(
                     scene_id=scene_id, im_id=im_id, gt_id=gt_id, obj_id=int(gt["obj_id"]), K=K,
@@ -182,6 +186,8 @@ class BopDataset:
                     bbox_visib=tuple(int(v) for v in info.get("bbox_visib", (-1, -1, -1, -1))),
                     rgb_path=rgb_path,
                     mask_visib_path=scene_dir / "mask_visib" / f"{im_id:06d}_{gt_id:06d}.png",
+                    depth_path=depth_path if depth_path.is_file() else None,
+                    depth_scale_mm=float(cameras[im_key].get("depth_scale", 1.0)),
                 )
 
     @staticmethod
@@ -324,6 +330,14 @@ def read_rgb(path: Path) -> np.ndarray:
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
+def read_depth_m(instance: BopInstance) -> np.ndarray:
+    """The instance's image depth (H, W) float32 in metres (0 = no measurement)."""
+    raw = cv2.imread(str(instance.depth_path), cv2.IMREAD_UNCHANGED)
+    if raw is None or raw.ndim != 2:
+        raise BopFormatError(f"{instance.depth_path} is not a single-channel depth image")
+    return raw.astype(np.float32) * np.float32(instance.depth_scale_mm * MM_TO_M)
+
+
 def make_sample(instance: BopInstance, pose_init: np.ndarray, catalog: ObjectCatalog, renderer: Renderer,
                 crop_size: int = 128, crop_scale: float = 1.2, image: np.ndarray | None = None,
                 full_image: bool = False) -> dict[str, np.ndarray]:
@@ -359,6 +373,8 @@ def make_sample(instance: BopInstance, pose_init: np.ndarray, catalog: ObjectCat
     }
     if full_image:
         sample["image"] = image
+        if instance.depth_path is not None:
+            sample[SCENE_DEPTH_KEY] = encode_scene_depth(read_depth_m(instance))
     return sample
 
 
@@ -371,6 +387,8 @@ def write_shards(dataset: BopDataset, instances: Sequence[BopInstance], poses_in
     instances, not the tens of thousands synthetic training needs."""
     out_dir.mkdir(parents=True, exist_ok=True)
     keys = SHARD_KEYS + ("symmetries",) + BOP_ID_KEYS + (("image",) if full_image else ())
+    if full_image and instances and all(inst.depth_path is not None for inst in instances):
+        keys += (SCENE_DEPTH_KEY,)  # every image has depth: the set supports VSD
     paths = []
     renderer = Renderer(crop_size, crop_size)
     try:

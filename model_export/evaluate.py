@@ -6,7 +6,12 @@ and reports, for the initial poses and for the refined poses at N = 1, 2, 4, 8:
 - ADD recall at 0.05 d and 0.1 d, overall, by visible-fraction bin (>= 0.7, 0.4-0.7, < 0.4)
   and averaged over objects (synth-v1's procedural objects have no symmetric appearance, so
   ADD(-S) is ADD for all of them; BOP objects with symmetries would use ADD-S);
-- BOP's AR_MSSD and AR_MSPD (bop_toolkit thresholds), at the default N;
+- BOP's AR_VSD, AR_MSSD, AR_MSPD and their mean AR (bop_toolkit thresholds), at the default
+  N: VSD where the set stores the scene depth (synth-v1 and the sweep sets do, and BOP shards
+  converted from a dataset with ``depth/``), from depth renders of the object's mesh (synth
+  sets rebuild it from its seed; BOP sets read ``--meshes``, the dataset's models folder);
+- for objects with symmetries (BOP shards carry them), ADD-S instead of ADD and symmetric
+  MSSD/MSPD;
 - the score's AUROC for separating correct (ADD < 0.1 d) from wrong refinements;
 - the time per refinement.
 
@@ -28,12 +33,14 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 
+from model_export.synth import SCENE_DEPTH_KEY, decode_scene_depth
 from service import metrics
 from service.geometry import rotation_angle_deg
 from service.pipeline import RefineTarget, prepare_rendered
@@ -41,6 +48,8 @@ from service.pipeline import RefineTarget, prepare_rendered
 VISIBILITY_BINS = (("visib>=0.7", 0.7, 1.01), ("visib 0.4-0.7", 0.4, 0.7), ("visib<0.4", 0.0, 0.4))
 EVAL_KEYS = ("target", "source", "source_depth", "K_crop", "K", "pose_init", "pose_gt", "points", "diameter",
              "visib_fract", "shape_seed")
+OPTIONAL_EVAL_KEYS = ("symmetries", SCENE_DEPTH_KEY, "bop_obj_id")  # loaded when the first shard has them
+VSD_DELTA_M = 0.015  # BOP19's visibility tolerance
 
 
 @dataclass
@@ -57,6 +66,7 @@ class EvalConfig:
     threads: int = 2
     out: str = ""  # default: <model>/eval-<data name>[-<method>]
     name: str = ""  # label in the report
+    meshes: str = ""  # BOP sets: the dataset's models folder (VSD, exact symmetries); synth sets need none
 
 
 class BatchRefiner(Protocol):
@@ -142,10 +152,12 @@ def load_benchmark(folder: str | Path, limit: int = 0) -> dict[str, np.ndarray]:
     shards = sorted(Path(folder).glob("shard_*.npz"))
     if not shards:
         raise FileNotFoundError(f"no shard_*.npz in {folder} (python -m model_export.synth --split synth-v1 --out {folder})")
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in EVAL_KEYS}
+    with np.load(shards[0]) as z:
+        keys = EVAL_KEYS + tuple(k for k in OPTIONAL_EVAL_KEYS if k in z.files)
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in keys}
     for path in shards:
         with np.load(path) as z:
-            for k in EVAL_KEYS:
+            for k in keys:
                 parts[k].append(z[k])
     data = {k: np.concatenate(v) for k, v in parts.items()}
     if limit:
@@ -153,6 +165,91 @@ def load_benchmark(folder: str | Path, limit: int = 0) -> dict[str, np.ndarray]:
     # the classical baseline needs the full images; load them only then (they are large)
     data["_shards"] = np.array([str(p) for p in shards])
     return data
+
+
+# ----------------------------------------------------------------------------- objects, VSD
+
+
+class ProceduralObjects:
+    """Objects of synthetic sets: the mesh rebuilt from its seed (deterministic), no symmetries."""
+
+    def __init__(self, max_meshes: int = 64) -> None:
+        self.max_meshes = max_meshes
+        self._meshes: OrderedDict[int, object] = OrderedDict()
+
+    def mesh(self, object_id: int) -> object:
+        from model_export.shapes import make_shape  # noqa: PLC0415
+
+        if object_id not in self._meshes:
+            self._meshes[object_id] = make_shape(object_id)
+            if len(self._meshes) > self.max_meshes:
+                self._meshes.popitem(last=False)
+        self._meshes.move_to_end(object_id)
+        return self._meshes[object_id]
+
+    def symmetries(self, object_id: int) -> list[np.ndarray]:
+        return [np.eye(4)]
+
+
+class CatalogObjects:
+    """Objects of BOP sets: the dataset's models folder, symmetries at bop_toolkit's step."""
+
+    def __init__(self, models_dir: str) -> None:
+        from service.catalog import ObjectCatalog  # noqa: PLC0415
+
+        self.catalog = ObjectCatalog(models_dir)
+
+    def mesh(self, object_id: int) -> object:
+        return self.catalog.get(str(object_id)).mesh
+
+    def symmetries(self, object_id: int) -> list[np.ndarray]:
+        return list(self.catalog.get(str(object_id)).symmetries)
+
+
+def shard_symmetries(padded: np.ndarray) -> list[np.ndarray]:
+    """A BOP shard's (M, 4, 4) training symmetries, identity padding removed (identity first)."""
+    unique = np.unique(np.round(padded.astype(np.float64), 6), axis=0)
+    rest = [t for t in unique if not np.allclose(t, np.eye(4))]
+    return [np.eye(4)] + rest
+
+
+class VsdScorer:
+    """VSD of poses against a sample's scene depth (BOP19: delta 15 mm, tau 0.05-0.5 d), from
+    depth renders of the object at the estimated and the true pose in the full image."""
+
+    def __init__(self, objects: ProceduralObjects | CatalogObjects, width: int, height: int) -> None:
+        from service.rendering import Renderer  # noqa: PLC0415
+
+        self.objects = objects
+        self.renderer = Renderer(width, height)
+
+    def _depth(self, object_id: int, pose: np.ndarray, K: np.ndarray) -> np.ndarray:
+        from service.rendering import SceneItem  # noqa: PLC0415
+
+        item = SceneItem(object_id, self.objects.mesh(object_id), pose)
+        return self.renderer.render([item], K, depth_only=True).depth
+
+    def errors(self, object_id: int, poses: list[np.ndarray], pose_gt: np.ndarray, K: np.ndarray,
+               scene_depth: np.ndarray, diameter: float) -> np.ndarray:
+        """(len(poses), len(BOP_VSD_TAUS)) VSD errors; ``scene_depth`` in metres (0 = none)."""
+        depth_gt = self._depth(object_id, pose_gt, K)
+        taus = [t * diameter for t in metrics.BOP_VSD_TAUS]
+        return np.array([metrics.vsd(self._depth(object_id, pose, K), depth_gt, scene_depth, VSD_DELTA_M, taus, K=K)
+                         for pose in poses])
+
+    def close(self) -> None:
+        self.renderer.close()
+
+
+def object_source(cfg: EvalConfig, data: dict[str, np.ndarray]) -> ProceduralObjects | CatalogObjects | None:
+    """Where meshes and symmetries come from: ``--meshes`` if given, procedural shapes for
+    synthetic sets, none for BOP sets without ``--meshes`` (no VSD then)."""
+    if cfg.meshes:
+        return CatalogObjects(cfg.meshes)
+    return None if "bop_obj_id" in data else ProceduralObjects()
+
+
+# ----------------------------------------------------------------------------- running
 
 
 @dataclass
@@ -169,6 +266,9 @@ class SampleErrors:
     object_id: np.ndarray
     seconds: float = 0.0
     poses: np.ndarray = field(default=None)  # (S, 4, 4) at the default N
+    vsd: np.ndarray | None = None  # (S, 2, len(BOP_VSD_TAUS)): initial, default N; None = no scene depth
+    symmetric: np.ndarray | None = None  # (S,) bool: ADD-S was used
+    vsd_note: str = ""  # why VSD is missing, when it is
 
 
 def run(cfg: EvalConfig, progress: bool = True) -> SampleErrors:
@@ -186,8 +286,18 @@ def run(cfg: EvalConfig, progress: bool = True) -> SampleErrors:
     mspd = np.zeros((n, 2))
     scores = np.zeros(n)
     final = np.zeros((n, 4, 4))
+    symmetric = np.zeros(n, dtype=bool)
     seconds = 0.0
-    identity = [np.eye(4)]
+    objects = object_source(cfg, data)
+    vsd_scorer, vsd, vsd_note = None, None, ""
+    if SCENE_DEPTH_KEY not in data:
+        vsd_note = "the set stores no scene depth"
+    elif objects is None:
+        vsd_note = "a BOP set needs --meshes (its models folder) for VSD"
+    else:
+        height, width = data[SCENE_DEPTH_KEY].shape[1:3]
+        vsd_scorer = VsdScorer(objects, width, height)
+        vsd = np.zeros((n, 2, len(metrics.BOP_VSD_TAUS)))
     for start in tqdm(range(0, n, cfg.batch_size), desc=f"eval {cfg.method}", disable=not progress):
         idx = np.arange(start, min(start + cfg.batch_size, n))
         batch = {k: v[idx] for k, v in data.items() if k in EVAL_KEYS}
@@ -200,18 +310,30 @@ def run(cfg: EvalConfig, progress: bool = True) -> SampleErrors:
             gt = batch["pose_gt"][j].astype(np.float64)
             pts = batch["points"][j].astype(np.float64)
             K = batch["K"][j].astype(np.float64)
+            object_id = int(data["shape_seed"][i])
+            if objects is not None:
+                syms = objects.symmetries(object_id)
+            else:
+                syms = shard_symmetries(data["symmetries"][i]) if "symmetries" in data else [np.eye(4)]
+            symmetric[i] = len(syms) > 1
             trail = [batch["pose_init"][j].astype(np.float64)] + [p[j] for p in poses]
             for k, pose in enumerate(trail):
-                add[i, k] = metrics.add(pose, gt, pts)
+                add[i, k] = metrics.add_or_adds(pose, gt, pts, symmetric[i])
                 rot[i, k] = rotation_angle_deg(pose[:3, :3], gt[:3, :3])
             final[i] = trail[cfg.default_iterations]
-            for c, pose in enumerate((trail[0], trail[cfg.default_iterations])):
-                mssd[i, c] = metrics.mssd(pose, gt, pts, identity)
-                mspd[i, c] = metrics.mspd(pose, gt, pts, K, identity)
-    if hasattr(refiner, "close"):  # the classical baseline owns a GL renderer
-        refiner.close()
+            ends = [trail[0], trail[cfg.default_iterations]]
+            for c, pose in enumerate(ends):
+                mssd[i, c] = metrics.mssd(pose, gt, pts, syms)
+                mspd[i, c] = metrics.mspd(pose, gt, pts, K, syms)
+            if vsd_scorer is not None:
+                vsd[i] = vsd_scorer.errors(object_id, ends, gt, K, decode_scene_depth(data[SCENE_DEPTH_KEY][i]),
+                                           float(data["diameter"][i]))
+    for owner in (refiner, vsd_scorer):  # the classical baseline and VSD own GL renderers
+        if owner is not None and hasattr(owner, "close"):
+            owner.close()
     return SampleErrors(add, rot, mssd, mspd, scores, data["diameter"].astype(np.float64),
-                        data["visib_fract"].astype(np.float64), data["shape_seed"], seconds / max(n, 1), final)
+                        data["visib_fract"].astype(np.float64), data["shape_seed"], seconds / max(n, 1), final,
+                        vsd, symmetric, vsd_note)
 
 
 def auroc(scores: np.ndarray, positive: np.ndarray) -> float:
@@ -247,12 +369,15 @@ def summarize(err: SampleErrors, cfg: EvalConfig) -> dict:
     correct = err.add[:, n_def] < 0.1 * err.diameter
     bop = {}
     for c, label in enumerate(("init", f"N={n_def}")):
-        bop[label] = {
-            "AR_MSSD": round(100 * float(np.mean([metrics.recall(err.mssd[:, c] / err.diameter, [t])
-                                                   for t in metrics.BOP_MSSD_THRESHOLDS])), 2),
-            "AR_MSPD": round(100 * float(np.mean([metrics.recall(err.mspd[:, c], [t])
-                                                   for t in metrics.BOP_MSPD_THRESHOLDS])), 2),
+        ar = {
+            "AR_MSSD": 100 * metrics.recall(err.mssd[:, c] / err.diameter, metrics.BOP_MSSD_THRESHOLDS),
+            "AR_MSPD": 100 * metrics.recall(err.mspd[:, c], metrics.BOP_MSPD_THRESHOLDS),
         }
+        if err.vsd is not None:  # bop_toolkit: the mean recall over every (tau, theta) pair
+            ar["AR_VSD"] = 100 * float(np.mean([metrics.recall(err.vsd[:, c, t], metrics.BOP_VSD_THRESHOLDS)
+                                                for t in range(err.vsd.shape[2])]))
+            ar["AR"] = float(np.mean([ar["AR_VSD"], ar["AR_MSSD"], ar["AR_MSPD"]]))
+        bop[label] = {k: round(v, 2) for k, v in ar.items()}
     return {
         "name": cfg.name or f"{cfg.method}" + (f"/{cfg.backend}" if cfg.method == "gmflow" else ""),
         "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
@@ -264,6 +389,8 @@ def summarize(err: SampleErrors, cfg: EvalConfig) -> dict:
         "median_add_over_diameter": {col: round(float(np.median(err.add[:, k] / err.diameter)), 4)
                                      for col, k in columns.items()},
         "bop": bop,
+        "bop_note": err.vsd_note or "AR = mean(AR_VSD, AR_MSSD, AR_MSPD)",
+        "symmetric_samples": int(err.symmetric.sum()) if err.symmetric is not None else 0,
         "score_auroc_add01": None if cfg.method != "gmflow" else round(auroc(err.score, correct), 4),
         "seconds_per_refinement": round(err.seconds, 5),
         "seconds_note": f"wall time of the refiner per sample at batch {cfg.batch_size}, {cfg.threads} threads, "
@@ -282,8 +409,9 @@ def markdown(report: dict) -> str:
     lines.append("| ADD-0.1d mean over objects | " + " | ".join(str(po.get(c, "")) for c in cols) + " |")
     rot = report["median_rotation_error_deg"]
     lines.append("| median rotation error (deg) | " + " | ".join(str(rot.get(c, "")) for c in cols) + " |")
-    lines += ["", "BOP (no symmetries on synth-v1): " + ", ".join(
-        f"{k}: AR_MSSD {v['AR_MSSD']}, AR_MSPD {v['AR_MSPD']}" for k, v in report["bop"].items()),
+    bop = "; ".join(f"{k}: " + ", ".join(f"{m} {v}" for m, v in row.items()) for k, row in report["bop"].items())
+    lines += ["", f"BOP ({report['bop_note']}; {report['symmetric_samples']} samples of symmetric objects "
+              f"scored with ADD-S): {bop}",
         f"Score AUROC (correct = ADD < 0.1 d at the default N): {report['score_auroc_add01']}",
         f"Time: {1e3 * report['seconds_per_refinement']:.1f} ms per refinement ({report['seconds_note']})", ""]
     return "\n".join(lines)
@@ -312,8 +440,9 @@ def evaluate(cfg: EvalConfig, progress: bool = True, command: str = "") -> dict:
     (out / "report.json").write_text(json.dumps(report, indent=1))
     (out / "report.md").write_text(markdown(report))
     write_bop_csv(out / "bop_results.csv", err)
+    extra = {} if err.vsd is None else {"vsd": err.vsd}
     np.savez_compressed(out / "errors.npz", add=err.add, rot_deg=err.rot_deg, score=err.score,
-                        diameter=err.diameter, visib=err.visib, object_id=err.object_id)
+                        diameter=err.diameter, visib=err.visib, object_id=err.object_id, **extra)
     report["out"] = str(out)
     return report
 
@@ -335,11 +464,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--threads", type=int, default=defaults.threads)
     parser.add_argument("--out", default="", help="report folder (default <model>/eval-<data>)")
     parser.add_argument("--name", default="")
+    parser.add_argument("--meshes", default="", help="BOP sets: the dataset's models folder (for VSD)")
     args = parser.parse_args(argv)
     cfg = EvalConfig(data=args.data, model=args.model, method=args.method, backend=args.backend,
                      checkpoint=args.checkpoint, iterations=tuple(int(x) for x in args.iterations.split(",")),
                      default_iterations=args.default_iterations, batch_size=args.batch_size, limit=args.limit,
-                     threads=args.threads, out=args.out, name=args.name)
+                     threads=args.threads, out=args.out, name=args.name, meshes=args.meshes)
     report = evaluate(cfg, command="python -m model_export.evaluate " + " ".join(argv if argv is not None else sys.argv[1:]))
     print(markdown(report))
     print(f"wrote {report['out']}")

@@ -198,6 +198,7 @@ class SampleGenerator:
         }
         if full_image:
             sample["image"] = image
+            sample[SCENE_DEPTH_KEY] = encode_scene_depth(scene.depth)
         return sample
 
     def _full_projection_area(self, item: SceneItem, K: np.ndarray) -> float:
@@ -226,6 +227,22 @@ def _photometric_jitter(image: np.ndarray, rng: np.random.Generator) -> np.ndarr
 
 # ----------------------------------------------------------------------------- shards
 
+# Full-image sets (synth-v1, the sweep sets) also store the scene's depth, occluders included,
+# for VSD: uint16 in SCENE_DEPTH_UNIT_M (0.1 mm, up to 6.5 m; 0 = no surface, the background).
+SCENE_DEPTH_KEY = "scene_depth"
+SCENE_DEPTH_UNIT_M = 1e-4
+FULL_IMAGE_KEYS = ("image", SCENE_DEPTH_KEY)
+
+
+def encode_scene_depth(depth_m: np.ndarray) -> np.ndarray:
+    return np.clip(np.round(depth_m / SCENE_DEPTH_UNIT_M), 0, np.iinfo(np.uint16).max).astype(np.uint16)
+
+
+def decode_scene_depth(depth: np.ndarray) -> np.ndarray:
+    """Stored scene depth -> metres (float32, 0 = no surface)."""
+    return depth.astype(np.float32) * np.float32(SCENE_DEPTH_UNIT_M)
+
+
 SHARD_KEYS = ("target", "source", "source_depth", "K_crop", "K", "pose_init", "pose_gt", "points",
               "diameter", "visib_fract", "shape_seed")
 
@@ -236,7 +253,7 @@ def write_shard(args: tuple[SynthConfig, int, int, int, str, bool]) -> str:
     samples = [gen.generate(np.random.default_rng([seed, shard_index, i]), full_image=full_image)
                for i in range(size)]
     gen.close()
-    keys = SHARD_KEYS + (("image",) if full_image else ())
+    keys = SHARD_KEYS + (FULL_IMAGE_KEYS if full_image else ())
     path = Path(out_dir) / f"shard_{shard_index:05d}.npz"
     np.savez(path, **{k: np.stack([s[k] for s in samples]) for k in keys})
     return str(path)

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import json
 import shutil
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -15,7 +15,7 @@ import pytest
 
 from model_export import bop
 from model_export.data import ShardDataset
-from model_export.synth import SHARD_KEYS
+from model_export.synth import SCENE_DEPTH_KEY, SHARD_KEYS, decode_scene_depth
 from service import geometry as geo
 from service.catalog import ObjectCatalog
 from service.rendering import Renderer, SceneItem
@@ -27,6 +27,7 @@ SPLIT = "test"
 # twice, one occluding the other (JPEG, like BOP's PBR renders)
 EXTENSIONS = {1: ".png", 2: ".jpg"}
 CROP = 64
+DEPTH_SCALE_MM = 0.1  # depth PNGs in 0.1 mm units, like YCB-V's
 
 
 @dataclass(frozen=True)
@@ -72,14 +73,16 @@ def overlapping_twins(catalog: ObjectCatalog, renderer: Renderer, rng: np.random
 
 def write_scene(scene_dir: Path, ext: str, scenes: list[Scene], catalog: ObjectCatalog, renderer: Renderer,
                 scene_id: int) -> list[Written]:
-    for sub in ("rgb", "mask_visib"):
+    for sub in ("rgb", "depth", "mask_visib"):
         (scene_dir / sub).mkdir(parents=True)
     cameras, gts, infos, written = {}, {}, {}, []
     for im_id, scene in enumerate(scenes):
         cv2.imwrite(str(scene_dir / "rgb" / f"{im_id:06d}{ext}"), cv2.cvtColor(scene.image, cv2.COLOR_RGB2BGR))
-        cameras[str(im_id)] = {"cam_K": scene.K.reshape(-1).tolist(), "depth_scale": 1.0}
+        cameras[str(im_id)] = {"cam_K": scene.K.reshape(-1).tolist(), "depth_scale": DEPTH_SCALE_MM}
         items = [SceneItem(oid, catalog.get(oid).mesh, pose) for oid, pose in zip(scene.object_ids, scene.poses_gt)]
         all_depth = renderer.render(items, scene.K, depth_only=True).depth
+        cv2.imwrite(str(scene_dir / "depth" / f"{im_id:06d}.png"),
+                    np.round(all_depth * 1000.0 / DEPTH_SCALE_MM).astype(np.uint16))
         gts[str(im_id)], infos[str(im_id)] = [], []
         for gt_id, item in enumerate(items):
             alone = renderer.render([item], scene.K, depth_only=True)
@@ -286,3 +289,25 @@ def test_command_line_writes_shards_from_a_results_csv(tiny_bop, dataset, tmp_pa
     with np.load(out / "shard_00000.npz") as shard:
         assert shard["image"].shape == (len(instances), 480, 640, 3)
         assert shard["bop_obj_id"].tolist() == [i.obj_id for i in instances]
+        depth = decode_scene_depth(shard[SCENE_DEPTH_KEY])
+    # the scene depth comes through in metres (depth_scale applied): the first image's PNG
+    raw = cv2.imread(str(root / SPLIT / "000001" / "depth" / "000000.png"), cv2.IMREAD_UNCHANGED)
+    np.testing.assert_allclose(depth[0], raw * DEPTH_SCALE_MM / 1000.0, atol=1e-4)
+    assert 0.3 < np.median(depth[0][depth[0] > 0]) < 1.0
+
+
+def test_evaluate_scores_bop_shards_with_the_datasets_meshes(tiny_bop, dataset, tmp_path):
+    """VSD on BOP shards needs the models folder (``--meshes``); without it the report says so."""
+    from model_export import evaluate as ev
+
+    root, _ = tiny_bop
+    instances = list(dataset.instances())
+    bop.write_shards(dataset, instances, bop.noisy_initial_poses(instances, seed=8), tmp_path / "shards",
+                     crop_size=CROP, full_image=True)
+    base = ev.EvalConfig(data=str(tmp_path / "shards"), method="init", iterations=(1,), default_iterations=1)
+    without = ev.evaluate(replace(base, out=str(tmp_path / "a")), progress=False)
+    assert "AR_VSD" not in without["bop"]["init"] and "--meshes" in without["bop_note"]
+    with_meshes = ev.evaluate(replace(base, out=str(tmp_path / "b"), meshes=str(root / "models")), progress=False)
+    assert 0.0 <= with_meshes["bop"]["init"]["AR_VSD"] <= 100.0
+    # MSSD/MSPD do not depend on where the (here symmetry-free) objects come from
+    assert with_meshes["bop"]["init"]["AR_MSSD"] == without["bop"]["init"]["AR_MSSD"]

@@ -1,0 +1,106 @@
+"""The evaluate command end to end on a tiny synth-v1-like set: ADD recall as computed by hand,
+BOP AR with VSD from the stored scene depth, the results CSV and the per-sample errors."""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from model_export import evaluate as ev
+from model_export.synth import SCENE_DEPTH_KEY, decode_scene_depth, synth_v1_config, write_shard
+from service import metrics
+from service.geometry import make_pose
+from tests.support import model_dir
+
+SAMPLES = 4
+
+
+@pytest.fixture(scope="module")
+def tiny_set(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("synth-v1-tiny")
+    write_shard((replace(synth_v1_config(), num_shapes=3), 2024, 0, SAMPLES, str(folder), True))
+    return folder
+
+
+def test_full_image_sets_store_the_scene_depth_in_metres(tiny_set):
+    with np.load(tiny_set / "shard_00000.npz") as shard:
+        depth = decode_scene_depth(shard[SCENE_DEPTH_KEY])
+        pose_gt, K = shard["pose_gt"], shard["K"]
+    assert depth.shape == (SAMPLES, 480, 640)
+    for d, pose, k in zip(depth, pose_gt, K):
+        u, v, _ = k @ (pose[:3, 3] / pose[2, 3])  # the object's centre, where it is in view
+        if 0 <= u < 640 and 0 <= v < 480:
+            assert 0.1 < d[int(v), int(u)] <= pose[2, 3] + 0.3  # the object or an occluder before it
+        assert (d == 0).any()  # the background has no surface
+
+
+def test_vsd_scorer_gives_zero_at_the_truth_and_one_for_a_disjoint_estimate(tiny_set):
+    data = ev.load_benchmark(tiny_set)
+    objects = ev.ProceduralObjects()
+    scorer = ev.VsdScorer(objects, 640, 480)
+    try:
+        i = int(np.argmax(data["visib_fract"]))
+        gt, K, d = data["pose_gt"][i].astype(np.float64), data["K"][i].astype(np.float64), float(data["diameter"][i])
+        aside = make_pose(gt[:3, :3], gt[:3, 3] + [1.5 * d, 0, 0])  # no overlap with the truth
+        errors = scorer.errors(int(data["shape_seed"][i]), [gt, aside], gt, K,
+                               decode_scene_depth(data[SCENE_DEPTH_KEY][i]), d)
+    finally:
+        scorer.close()
+    assert errors.shape == (2, len(metrics.BOP_VSD_TAUS))
+    np.testing.assert_allclose(errors[0], 0.0, atol=1e-9)
+    np.testing.assert_allclose(errors[1], 1.0, atol=1e-9)
+
+
+def test_evaluate_the_initial_poses(tiny_set, tmp_path):
+    cfg = ev.EvalConfig(data=str(tiny_set), method="init", iterations=(1,), default_iterations=1, out=str(tmp_path))
+    report = ev.evaluate(cfg, progress=False)
+    data = ev.load_benchmark(tiny_set)
+    add = np.array([metrics.add(p0, gt, pts) for p0, gt, pts in zip(data["pose_init"].astype(np.float64),
+                                                                    data["pose_gt"].astype(np.float64),
+                                                                    data["points"].astype(np.float64))])
+    assert report["add_recall_pct"]["ADD-0.1d all"]["init"] == pytest.approx(
+        100 * np.mean(add < 0.1 * data["diameter"]), abs=0.01)
+    bop = report["bop"]["init"]
+    assert set(bop) == {"AR_VSD", "AR_MSSD", "AR_MSPD", "AR"}
+    assert 0.0 <= bop["AR_VSD"] <= 100.0
+    assert bop["AR"] == pytest.approx(np.mean([bop["AR_VSD"], bop["AR_MSSD"], bop["AR_MSPD"]]), abs=0.01)
+    errors = np.load(tmp_path / "errors.npz")
+    assert errors["vsd"].shape == (SAMPLES, 2, len(metrics.BOP_VSD_TAUS))
+    assert ((errors["vsd"] >= 0) & (errors["vsd"] <= 1)).all()
+    with open(tmp_path / "bop_results.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == SAMPLES and [int(r["obj_id"]) for r in rows] == data["shape_seed"].tolist()
+    assert "AR_VSD" in (tmp_path / "report.md").read_text()
+
+
+def test_evaluate_the_shipped_model_improves_vsd_on_average(tiny_set, tmp_path):
+    cfg = ev.EvalConfig(data=str(tiny_set), model=str(model_dir()), iterations=(1, 4), default_iterations=4,
+                        out=str(tmp_path))
+    report = ev.evaluate(cfg, progress=False)
+    errors = np.load(tmp_path / "errors.npz")["vsd"]
+    assert errors[:, 1].mean() < errors[:, 0].mean()  # refined poses (N = 4) against the initial ones
+    assert report["bop"]["N=4"]["AR_VSD"] >= report["bop"]["init"]["AR_VSD"]
+
+
+def test_a_set_without_scene_depth_reports_why_vsd_is_missing(tmp_path):
+    folder = tmp_path / "set"
+    folder.mkdir()
+    write_shard((replace(synth_v1_config(), num_shapes=3), 7, 0, 2, str(folder), False))
+    report = ev.evaluate(ev.EvalConfig(data=str(folder), method="init", iterations=(1,), default_iterations=1,
+                                       out=str(tmp_path / "out")), progress=False)
+    assert "AR_VSD" not in report["bop"]["init"]
+    assert "no scene depth" in report["bop_note"]
+
+
+def test_shard_symmetries_drop_the_identity_padding():
+    flip = np.diag([-1.0, -1.0, 1.0, 1.0])  # 180 deg about z
+    padded = np.tile(np.eye(4, dtype=np.float32), (8, 1, 1))
+    padded[1] = flip
+    syms = ev.shard_symmetries(padded)
+    assert len(syms) == 2
+    np.testing.assert_allclose(syms[0], np.eye(4))
+    np.testing.assert_allclose(syms[1], flip)
+    assert len(ev.shard_symmetries(np.tile(np.eye(4), (8, 1, 1)))) == 1  # no symmetry: ADD, not ADD-S
