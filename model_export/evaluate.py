@@ -389,7 +389,7 @@ def summarize(err: SampleErrors, cfg: EvalConfig) -> dict:
         "median_add_over_diameter": {col: round(float(np.median(err.add[:, k] / err.diameter)), 4)
                                      for col, k in columns.items()},
         "bop": bop,
-        "bop_note": err.vsd_note or "AR = mean(AR_VSD, AR_MSSD, AR_MSPD)",
+        "bop_note": "AR = mean(AR_VSD, AR_MSSD, AR_MSPD)" if err.vsd is not None else (err.vsd_note or "no VSD"),
         "symmetric_samples": int(err.symmetric.sum()) if err.symmetric is not None else 0,
         "score_auroc_add01": None if cfg.method != "gmflow" else round(auroc(err.score, correct), 4),
         "seconds_per_refinement": round(err.seconds, 5),

@@ -306,6 +306,7 @@ def fingerprint(cfg: EvalConfig, spec: MethodSpec) -> str:
 
 
 ERROR_FIELDS = ("add", "rot_deg", "mssd", "mspd", "score", "diameter", "visib", "object_id", "poses")
+OPTIONAL_ERROR_FIELDS = ("vsd", "symmetric")  # None when the set has no scene depth / symmetries
 
 
 def evaluate_cached(spec: MethodSpec, data: Path, iterations: Sequence[int], default_iterations: int,
@@ -320,12 +321,13 @@ def evaluate_cached(spec: MethodSpec, data: Path, iterations: Sequence[int], def
     if cache.is_file():
         with np.load(cache) as z:
             if str(z["fingerprint"]) == key:
-                err = SampleErrors(**{k: z[k] for k in ERROR_FIELDS}, seconds=float(z["seconds"]))
+                err = SampleErrors(**{k: z[k] for k in ERROR_FIELDS + OPTIONAL_ERROR_FIELDS if k in z.files},
+                                   seconds=float(z["seconds"]))
     if err is None:
         err = run(cfg, progress=progress)
         cache_dir.mkdir(parents=True, exist_ok=True)
         np.savez(cache, fingerprint=np.array(key), seconds=np.array(err.seconds),
-                 **{k: getattr(err, k) for k in ERROR_FIELDS})
+                 **{k: getattr(err, k) for k in ERROR_FIELDS + OPTIONAL_ERROR_FIELDS if getattr(err, k) is not None})
     report = summarize(err, cfg)
     report.update(label=spec.label, variant=spec.variant, set=data.name)
     return err, report
@@ -556,13 +558,16 @@ def table_add(reports: Sequence[dict]) -> str:
 
 
 def table_bop(reports: Sequence[dict], reports_n8: Sequence[dict]) -> str:
-    """Tab. II: BOP average recalls (0-1) at N = 4 (and N = 8 for learned methods); VSD needs
-    the scene depth, which synth-v1 does not store."""
+    """Tab. II: BOP average recalls (0-1) at N = 4 (and N = 8 for learned methods). "Avg." is
+    BOP's mean of the three; a set without scene depth has no VSD, and then no "Avg."."""
     rows = []
 
     def add_row(label: str, bop: dict) -> None:
-        mssd, mspd = bop["AR_MSSD"] / 100, bop["AR_MSPD"] / 100
-        rows.append([label, f"{(mssd + mspd) / 2:.3f}", f"{mspd:.3f}", "n/a", f"{mssd:.3f}"])
+        mssd, mspd, vsd = bop["AR_MSSD"] / 100, bop["AR_MSPD"] / 100, bop.get("AR_VSD")
+        if vsd is None:
+            rows.append([label, "n/a", f"{mspd:.3f}", "n/a", f"{mssd:.3f}"])
+        else:
+            rows.append([label, f"{bop['AR'] / 100:.3f}", f"{mspd:.3f}", f"{vsd / 100:.3f}", f"{mssd:.3f}"])
 
     ordered = sorted(reports, key=_method_order)
     by_label_n8 = {r.get("label"): r for r in reports_n8}
@@ -574,7 +579,7 @@ def table_bop(reports: Sequence[dict], reports_n8: Sequence[dict]) -> str:
         add_row(f"{label} (N={r['config']['default_iterations']})", r["bop"][f"N={r['config']['default_iterations']}"])
         if label in by_label_n8:
             add_row(f"{label} (N=8)", by_label_n8[label]["bop"]["N=8"])
-    return markdown_table(["method", "Avg. (MSPD, MSSD)", "AR_MSPD", "AR_VSD", "AR_MSSD"], rows)
+    return markdown_table(["method", "Avg.", "AR_MSPD", "AR_VSD", "AR_MSSD"], rows)
 
 
 def table_ablation(reports: Sequence[dict], noise: dict | None) -> str:

@@ -255,6 +255,8 @@ def test_cached_errors_are_reused_and_invalidated_by_the_settings(swept, tiny_se
     monkeypatch.setattr(sweeps, "run", lambda *a, **k: pytest.fail("re-evaluated despite a valid cache"))
     again, _ = sweeps.evaluate_cached(init, tiny_set, (4,), 4, opts.cache, progress=False)
     np.testing.assert_array_equal(before.add, again.add)
+    assert before.vsd is not None
+    np.testing.assert_array_equal(before.vsd, again.vsd)  # VSD errors are cached too
     with pytest.raises(pytest.fail.Exception):
         sweeps.evaluate_cached(replace(init, limit=2), tiny_set, (4,), 4, opts.cache, progress=False)
 
@@ -277,7 +279,10 @@ def test_results_tables_are_filled_from_the_reports(swept, tmp_path) -> None:
     assert init_row.startswith("| all | ") and f"| {report['add_recall_pct']['ADD-0.1d all']['init']:.1f} |" in init_row
     assert "not trained" in tables["tab3"] and "| B0 |" in tables["tab3"]
     gm_n8 = json.loads((opts.out / "reports" / "synth-v1-N8" / "gmflow.json").read_text())
-    assert f"{gm_n8['bop']['N=8']['AR_MSSD'] / 100:.3f}" in tables["tab2"] and "n/a" in tables["tab2"]
+    # the tiny set stores its scene depth, so Tab. II has VSD and BOP's three-way average
+    bop_n8 = gm_n8["bop"]["N=8"]
+    assert f"| {bop_n8['AR'] / 100:.3f} | {bop_n8['AR_MSPD'] / 100:.3f} | {bop_n8['AR_VSD'] / 100:.3f} | " \
+        f"{bop_n8['AR_MSSD'] / 100:.3f} |" in tables["tab2"]
     assert "31.5" in tables["tab4"] and "52.3" in tables["tab4"]
     assert "python -m model_export.sweeps --test" in tables["commands"]
     assert (opts.out / "tab1.md").read_text().strip() == tables["tab1"].strip()
