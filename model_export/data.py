@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -53,7 +54,7 @@ class ShardDataset:
                     if missing:
                         raise KeyError(f"{path} lacks {missing}, which the first shard read has")
                     chunk = {k: shard[k] for k in self.keys}
-            except (OSError, ValueError, EOFError):  # a shard still being written
+            except (OSError, ValueError, EOFError, zipfile.BadZipFile):  # a shard still being written (old writers)
                 continue
             if self.max_samples is not None:
                 chunk = {k: v[: self.max_samples - len(self)] for k, v in chunk.items()}

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
+import os
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -33,6 +34,9 @@ from service.rendering import FIXED_LIGHTING, Lighting, Renderer, SceneItem
 IMAGE_WIDTH, IMAGE_HEIGHT = 640, 480
 FOCAL = 572.4  # LINEMOD-like camera
 NUM_POINTS = 1000  # model points per sample for the point-matching loss
+# Scene placements tried per sample.  Raising it keeps every existing sample bit-identical (the
+# first tries consume the same random numbers); the occluded split needs more than 20.
+MAX_PLACEMENT_ATTEMPTS = 200
 
 
 @dataclass(frozen=True)
@@ -147,7 +151,7 @@ class SampleGenerator:
         mesh, points, diameter = self._shape(shape_seed)
         K = np.array([[FOCAL, 0, IMAGE_WIDTH / 2 + rng.normal(scale=5)],
                       [0, FOCAL, IMAGE_HEIGHT / 2 + rng.normal(scale=5)], [0, 0, 1.0]])
-        for _attempt in range(20):
+        for _attempt in range(MAX_PLACEMENT_ATTEMPTS):
             z = rng.uniform(*cfg.depth_range)
             # object centre anywhere in the image, so that some are truncated by the border
             u, v = rng.uniform(0, IMAGE_WIDTH), rng.uniform(0, IMAGE_HEIGHT)
@@ -173,7 +177,7 @@ class SampleGenerator:
             if visib_fract >= cfg.min_visible:
                 break
         else:
-            raise RuntimeError("could not place a sufficiently visible object in 20 attempts")
+            raise RuntimeError(f"could not place a sufficiently visible object in {MAX_PLACEMENT_ATTEMPTS} attempts")
         background = random_background(rng, IMAGE_WIDTH, IMAGE_HEIGHT)
         image = np.where(scene.mask[..., None], scene.rgb, background)
         image = _photometric_jitter(image, rng)
@@ -255,7 +259,10 @@ def write_shard(args: tuple[SynthConfig, int, int, int, str, bool]) -> str:
     gen.close()
     keys = SHARD_KEYS + (FULL_IMAGE_KEYS if full_image else ())
     path = Path(out_dir) / f"shard_{shard_index:05d}.npz"
-    np.savez(path, **{k: np.stack([s[k] for s in samples]) for k in keys})
+    tmp = path.with_name(path.name + ".tmp")  # a trainer refreshing the folder never sees half a shard
+    with open(tmp, "wb") as f:
+        np.savez(f, **{k: np.stack([s[k] for s in samples]) for k in keys})
+    os.replace(tmp, path)
     return str(path)
 
 

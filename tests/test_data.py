@@ -58,3 +58,24 @@ def test_max_samples_cuts_inside_a_shard_and_batches_keep_the_order_asked(tmp_pa
     assert len(data) == 4
     assert data.column("shape_seed").tolist() == [0, 1, 2, 3]
     assert data.batch(np.array([3, 0, 2, 3]))["shape_seed"].tolist() == [3, 0, 2, 3]
+
+
+def test_a_half_written_shard_is_skipped_until_it_is_complete(tmp_path):
+    folder = tmp_path / "a"
+    write_fake_shard(folder, 0, 2, first_id=0)
+    write_fake_shard(folder, 1, 2, first_id=2)
+    whole = (folder / "shard_00001.npz").read_bytes()
+    (folder / "shard_00001.npz").write_bytes(whole[: len(whole) // 2])  # a writer without atomic rename
+    data = ShardDataset(folder)
+    assert len(data) == 2
+    (folder / "shard_00001.npz").write_bytes(whole)
+    assert data.refresh() == 4
+
+
+def test_shards_are_written_atomically(tmp_path):
+    """``write_shard`` renames a finished file into place: no ``shard_*.npz`` is ever partial."""
+    from model_export.synth import SynthConfig, write_shard
+
+    path = write_shard((SynthConfig(crop_size=32, num_shapes=2), 1, 0, 1, str(tmp_path), False))
+    assert Path(path).name == "shard_00000.npz" and len(ShardDataset(tmp_path)) == 1
+    assert not list(tmp_path.glob("*.tmp"))
