@@ -26,9 +26,8 @@ in the original camera frame directly.
 from __future__ import annotations
 
 import time
-from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
-from typing import Any, Hashable
+from typing import TYPE_CHECKING, Any, Hashable
 
 import cv2
 import numpy as np
@@ -36,6 +35,9 @@ import numpy as np
 from service import geometry as geo
 from service.catalog import ObjectCatalog
 from service.rendering import FIXED_LIGHTING, Renderer, SceneItem
+
+if TYPE_CHECKING:
+    from model_export.shapes import ShapeCache
 
 
 @dataclass(frozen=True)
@@ -364,7 +366,7 @@ class ShardClassicalRefiner:
         self.config = config or ClassicalConfig()
         self.max_meshes = max_meshes
         self._refiner: ClassicalRefiner | None = None
-        self._meshes: OrderedDict[int, Any] = OrderedDict()
+        self._shapes: ShapeCache | None = None
         self._locations: list[tuple[str, int]] = []  # global sample index -> (shard path, index in shard)
         self._images: tuple[str, np.ndarray] | None = None  # the one shard whose images are loaded
 
@@ -402,14 +404,11 @@ class ShardClassicalRefiner:
         return self._refiner
 
     def _mesh(self, shape_seed: int) -> Any:
-        from model_export.shapes import make_shape  # noqa: PLC0415
+        if self._shapes is None:
+            from model_export.shapes import ShapeCache  # noqa: PLC0415
 
-        if shape_seed not in self._meshes:
-            self._meshes[shape_seed] = make_shape(shape_seed)
-            while len(self._meshes) > self.max_meshes:
-                self._meshes.popitem(last=False)
-        self._meshes.move_to_end(shape_seed)
-        return self._meshes[shape_seed]
+            self._shapes = ShapeCache(self.max_meshes)
+        return self._shapes.get(shape_seed)
 
     def _image(self, index: int) -> np.ndarray:
         if not self._locations:

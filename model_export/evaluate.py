@@ -33,7 +33,6 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Protocol
@@ -174,18 +173,12 @@ class ProceduralObjects:
     """Objects of synthetic sets: the mesh rebuilt from its seed (deterministic), no symmetries."""
 
     def __init__(self, max_meshes: int = 64) -> None:
-        self.max_meshes = max_meshes
-        self._meshes: OrderedDict[int, object] = OrderedDict()
+        from model_export.shapes import ShapeCache  # noqa: PLC0415
+
+        self.shapes = ShapeCache(max_meshes)
 
     def mesh(self, object_id: int) -> object:
-        from model_export.shapes import make_shape  # noqa: PLC0415
-
-        if object_id not in self._meshes:
-            self._meshes[object_id] = make_shape(object_id)
-            if len(self._meshes) > self.max_meshes:
-                self._meshes.popitem(last=False)
-        self._meshes.move_to_end(object_id)
-        return self._meshes[object_id]
+        return self.shapes.get(object_id)
 
     def symmetries(self, object_id: int) -> list[np.ndarray]:
         return [np.eye(4)]

@@ -12,6 +12,8 @@ oriented sinusoids, stripes, checkers and spots in a random palette).  Units: me
 
 from __future__ import annotations
 
+from collections import OrderedDict
+
 import numpy as np
 import trimesh
 
@@ -151,3 +153,20 @@ def sample_surface_points(mesh: trimesh.Trimesh, count: int, seed: int) -> np.nd
     """``count`` points sampled uniformly on the surface (deterministic by seed)."""
     points, _ = trimesh.sample.sample_surface(mesh, count, seed=seed)
     return np.asarray(points, dtype=np.float32)
+
+
+class ShapeCache:
+    """Meshes by shape seed, built on first use (``make_shape`` is deterministic, so a mesh
+    dropped from the cache comes back identical); the ``max_meshes`` last used are kept."""
+
+    def __init__(self, max_meshes: int = 64) -> None:
+        self.max_meshes = max_meshes
+        self._meshes: OrderedDict[int, trimesh.Trimesh] = OrderedDict()
+
+    def get(self, seed: int) -> trimesh.Trimesh:
+        if seed not in self._meshes:
+            self._meshes[seed] = make_shape(seed)
+            while len(self._meshes) > self.max_meshes:
+                self._meshes.popitem(last=False)
+        self._meshes.move_to_end(seed)
+        return self._meshes[seed]
