@@ -54,7 +54,7 @@ class ShardDataset:
                     if missing:
                         raise KeyError(f"{path} lacks {missing}, which the first shard read has")
                     chunk = {k: shard[k] for k in self.keys}
-            except (OSError, ValueError, EOFError, zipfile.BadZipFile):  # a shard still being written (old writers)
+            except (OSError, ValueError, EOFError, zipfile.BadZipFile):  # half written by a writer that does not rename
                 continue
             if self.max_samples is not None:
                 chunk = {k: v[: self.max_samples - len(self)] for k, v in chunk.items()}

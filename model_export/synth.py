@@ -9,6 +9,10 @@ exactly as the service does, and the source render at the initial pose with ``K_
 background and the service's fixed lighting.  The ground-truth flow is derived in training
 from the source depth and the two poses (:mod:`model_export.torch_geometry`).
 
+Splits (``--split``): ``train`` (600 training shapes, an occluder in 60 % of scenes),
+``train-occluded`` (the same shapes, 1-3 occluders in every scene: mostly < 0.7 visible) and
+``synth-v1`` (the benchmark: 60 held-out shapes, full images and scene depth stored).
+
 Everything is a function of ``(split seed, sample index)``: shards are reproducible.
 Rendering needs a GL context, which does not survive ``fork``: shards are written by
 ``spawn`` workers.
