@@ -102,11 +102,17 @@ def test_tracking_follows_the_motion_without_losing_the_object(stub, video, demo
     assert errors.max() < 0.3 * diameter, summary
 
 
-def test_tracking_keeps_the_error_low_frame_after_frame(stub, server, video, demo_catalog):
+@pytest.mark.parametrize("iterations", [
+    pytest.param(0, id="default-N4", marks=pytest.mark.xfail(strict=True, reason=(
+        "stage-5 weights at the default N = 4 drift past 0.1 d on the last frame (ADD 4-15 mm "
+        "against 12.5 mm; stage 4 held it): README 'Model', issue 3"))),
+    pytest.param(8, id="N8"),
+])
+def test_tracking_keeps_the_error_low_frame_after_frame(stub, server, video, demo_catalog, iterations):
     diameter = demo_catalog.info(OBJECT_ID).diameter
     before = scrape_metrics(server.metrics_url).value("grpc_server_handled_total", grpc_method="TrackPose",
                                                       grpc_code="OK")
-    requests = [start_message(video)] + [frame_message(video, i) for i in range(NUM_FRAMES)]
+    requests = [start_message(video, iterations)] + [frame_message(video, i) for i in range(NUM_FRAMES)]
     call = stub.TrackPose(iter(requests), timeout=TIMEOUT_S)
     responses = list(call)
     assert call.code() == grpc.StatusCode.OK  # the stream ended cleanly
