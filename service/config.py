@@ -32,6 +32,9 @@ class ServerConfig:
     queue_size: int = 8  # admitted requests waiting for a worker; beyond: RESOURCE_EXHAUSTED
     default_iterations: int = 0  # 0 = the model manifest's default
     max_iterations: int = 16
+    # TrackPose's default when TrackStart.iterations is 0.  Each frame starts from the previous
+    # result, so a frame's residual error carries into the next: tracking pays for more steps.
+    track_iterations: int = 8
     max_message_mb: int = 16  # gRPC receive limit; bigger messages are refused before decoding
     max_image_pixels: int = 4096 * 4096
     max_objects_per_request: int = 16

@@ -115,7 +115,8 @@ def _load(handle: ServerHandle) -> None:
 def create_server(cfg: ServerConfig, load_in_background: bool = True) -> ServerHandle:
     telemetry = Telemetry()
     admission = AdmissionController(cfg.workers, cfg.queue_size)
-    limits = Limits(cfg.default_iterations, cfg.max_iterations, cfg.max_image_pixels, cfg.max_objects_per_request)
+    limits = Limits(cfg.default_iterations, cfg.max_iterations, cfg.max_image_pixels, cfg.max_objects_per_request,
+                    track_iterations=cfg.track_iterations)
     servicer = PoseRefinerServicer(limits, admission, telemetry)
     capacity = cfg.workers + cfg.queue_size
     max_bytes = cfg.max_message_mb * 2**20

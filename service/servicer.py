@@ -29,6 +29,7 @@ class Limits:
     max_iterations: int
     max_image_pixels: int
     max_objects_per_request: int
+    track_iterations: int = 0  # TrackPose's default (0 = default_iterations); capped by max_iterations
 
 
 class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
@@ -67,8 +68,9 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
                 raise Cancelled("the client cancelled the call")
         return check
 
-    def _iterations(self, requested: int) -> int:
-        return convert.iterations_from(requested, self.limits.default_iterations, self.limits.max_iterations)
+    def _iterations(self, requested: int, default: int = 0) -> int:
+        default = min(default or self.limits.default_iterations, self.limits.max_iterations)
+        return convert.iterations_from(requested, default, self.limits.max_iterations)
 
     def _check_object(self, catalog: ObjectCatalog, object_id: str, field: str) -> str:
         convert.object_id_from(object_id, field)
@@ -171,7 +173,7 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
                     raise InvalidArgument("start.initial_pose", "is required")
                 state = {"object_id": start.object_id, "camera": start.camera,
                          "pose": convert.pose_from_proto(start.initial_pose, "start.initial_pose"),
-                         "iterations": self._iterations(start.iterations)}
+                         "iterations": self._iterations(start.iterations, self.limits.track_iterations)}
                 continue
             if kind != "frame":
                 raise InvalidArgument(f"message[{index}]", "is empty: send a start or a frame")

@@ -14,6 +14,7 @@ from gmflow.v1 import refiner_pb2 as pb
 from gmflow.v1 import refiner_pb2_grpc as pb_grpc
 from service import geometry as geo
 from service.client import camera_message, image_message, pose_array, pose_message
+from service.config import ServerConfig
 from service.rendering import Lighting, Renderer, SceneItem
 from service.scenes import FOCAL, HEIGHT, WIDTH, background, perturb, random_rotation
 from tests.support import pose_error, scrape_metrics
@@ -103,10 +104,10 @@ def test_tracking_follows_the_motion_without_losing_the_object(stub, video, demo
 
 
 @pytest.mark.parametrize("iterations", [
-    pytest.param(0, id="default-N4", marks=pytest.mark.xfail(strict=True, reason=(
-        "stage-5 weights at the default N = 4 drift past 0.1 d on the last frame (ADD 4-15 mm "
-        "against 12.5 mm; stage 4 held it): README 'Model', issue 3"))),
-    pytest.param(8, id="N8"),
+    pytest.param(0, id="server-default"),  # --track-iterations, 8
+    pytest.param(4, id="N4", marks=pytest.mark.xfail(strict=True, reason=(
+        "stage-5 weights at N = 4 (RefinePose's default) drift past 0.1 d on the last frame (ADD "
+        "4-15 mm against 12.5 mm; stage 4 held it): why TrackPose defaults to 8 (README 'Model')"))),
 ])
 def test_tracking_keeps_the_error_low_frame_after_frame(stub, server, video, demo_catalog, iterations):
     diameter = demo_catalog.info(OBJECT_ID).diameter
@@ -121,8 +122,9 @@ def test_tracking_keeps_the_error_low_frame_after_frame(stub, server, video, dem
     # Motion per frame (2 deg, ~7 mm) is what tracking must absorb; the ADD-0.1d criterion holds
     # on every frame, so the track neither drifts nor gets lost.
     assert max(errors) < 0.1 * diameter, f"ADD per frame (mm): {np.round(1e3 * np.array(errors), 1)}"
+    expected_iterations = iterations or ServerConfig().track_iterations  # the fixture's server runs the defaults
     for r in responses:
-        assert r.iterations_run > 0 and 0.0 <= r.score <= 1.0 and r.timings.total_ms > 0
+        assert r.iterations_run == expected_iterations and 0.0 <= r.score <= 1.0 and r.timings.total_ms > 0
     after = scrape_metrics(server.metrics_url).value("grpc_server_handled_total", grpc_method="TrackPose",
                                                      grpc_code="OK")
     assert after == before + 1
