@@ -48,7 +48,7 @@ from typing import Sequence
 import numpy as np
 
 from model_export.evaluate import VISIBILITY_BINS, EvalConfig, SampleErrors, run, summarize
-from model_export.synth import SHARD_KEYS, SynthConfig, generate_shards, synth_v1_config
+from model_export.synth import FULL_IMAGE_KEYS, SHARD_KEYS, SynthConfig, generate_shards, synth_v1_config
 
 SET_SHARD_SIZE = 50  # small shards: a pool grows in small steps and a shard's images stay ~50 MB
 OCCLUSION_SEED = 3031
@@ -218,7 +218,8 @@ def write_subset(pool: Path, indices: np.ndarray, out: Path, num_pool_shards: in
             count = len(z["diameter"])
             local = [i - offset for i in range(offset, offset + count) if i in wanted]
             if local:
-                arrays = {k: z[k][local] for k in SHARD_KEYS + ("image",)}
+                # the full-image keys the pool has (images; scene depth when it stores it, for VSD)
+                arrays = {k: z[k][local] for k in SHARD_KEYS + tuple(k for k in FULL_IMAGE_KEYS if k in z.files)}
                 for j, i in enumerate(local):
                     samples[offset + i] = {k: v[j] for k, v in arrays.items()}
         offset += count

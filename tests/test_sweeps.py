@@ -114,6 +114,7 @@ def test_subset_copies_the_selected_samples_in_order(tiny_set, tmp_path) -> None
     for key in ("target", "pose_gt", "visib_fract", "shape_seed"):
         np.testing.assert_array_equal(copied[key], pool[key][[4, 1, 3]], err_msg=key)
     np.testing.assert_array_equal(sweeps.read_key(out, "image")[0], sweeps.read_key(tiny_set, "image")[4])
+    np.testing.assert_array_equal(sweeps.read_key(out, "scene_depth")[0], sweeps.read_key(tiny_set, "scene_depth")[4])
     stamp = (out / "shard_00000.npz").stat().st_mtime_ns
     sweeps.write_subset(tiny_set, np.array([4, 1, 3]), tmp_path / "subset", num_pool_shards=2, shard_size=2)
     assert (out / "shard_00000.npz").stat().st_mtime_ns == stamp  # same selection: reused
