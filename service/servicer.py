@@ -69,8 +69,10 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
         return check
 
     def _iterations(self, requested: int, default: int = 0) -> int:
-        default = min(default or self.limits.default_iterations, self.limits.max_iterations)
-        return convert.iterations_from(requested, default, self.limits.max_iterations)
+        return convert.iterations_from(requested, self._default_iterations(default), self.limits.max_iterations)
+
+    def _default_iterations(self, default: int = 0) -> int:
+        return min(default or self.limits.default_iterations, self.limits.max_iterations)
 
     def _check_object(self, catalog: ObjectCatalog, object_id: str, field: str) -> str:
         convert.object_id_from(object_id, field)
@@ -158,7 +160,8 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
         return pb.ServerInfo(model=self.model_name, model_sha256=self.model_sha, input_size=self.input_size,
                              default_iterations=self.limits.default_iterations, max_iterations=self.limits.max_iterations,
                              max_image_pixels=self.limits.max_image_pixels,
-                             max_objects_per_request=self.limits.max_objects_per_request, version=__version__)
+                             max_objects_per_request=self.limits.max_objects_per_request, version=__version__,
+                             default_track_iterations=self._default_iterations(self.limits.track_iterations))
 
     def TrackPose(self, request_iterator: Iterator[pb.TrackPoseRequest], context) -> Iterator[pb.TrackPoseResponse]:
         """State per stream: object, camera message, iterations and the last pose."""

@@ -109,6 +109,7 @@ def test_server_info_reports_model_and_limits(stub, manifest):
     assert info.default_iterations == manifest["default_iterations"]
     assert len(info.model_sha256) == 64 and int(info.model_sha256, 16) >= 0
     assert info.max_iterations >= info.default_iterations
+    assert 0 < info.default_track_iterations <= info.max_iterations
     assert info.max_image_pixels > 640 * 480
     assert info.max_objects_per_request >= 3
     assert info.version == __version__

@@ -122,7 +122,10 @@ def test_tracking_keeps_the_error_low_frame_after_frame(stub, server, video, dem
     # Motion per frame (2 deg, ~7 mm) is what tracking must absorb; the ADD-0.1d criterion holds
     # on every frame, so the track neither drifts nor gets lost.
     assert max(errors) < 0.1 * diameter, f"ADD per frame (mm): {np.round(1e3 * np.array(errors), 1)}"
-    expected_iterations = iterations or ServerConfig().track_iterations  # the fixture's server runs the defaults
+    # The fixture's server runs the defaults, and GetServerInfo reports TrackPose's.
+    reported_default = stub.GetServerInfo(pb.GetServerInfoRequest(), timeout=TIMEOUT_S).default_track_iterations
+    assert reported_default == ServerConfig().track_iterations
+    expected_iterations = iterations or reported_default
     for r in responses:
         assert r.iterations_run == expected_iterations and 0.0 <= r.score <= 1.0 and r.timings.total_ms > 0
     after = scrape_metrics(server.metrics_url).value("grpc_server_handled_total", grpc_method="TrackPose",
