@@ -105,9 +105,7 @@ def test_tracking_follows_the_motion_without_losing_the_object(stub, video, demo
 
 @pytest.mark.parametrize("iterations", [
     pytest.param(0, id="server-default"),  # --track-iterations, 8
-    pytest.param(4, id="N4", marks=pytest.mark.xfail(strict=True, reason=(
-        "stage-5 weights at N = 4 (RefinePose's default) drift past 0.1 d on the last frame (ADD "
-        "4-15 mm against 12.5 mm; stage 4 held it): why TrackPose defaults to 8 (README 'Model')"))),
+    pytest.param(4, id="N4"),  # RefinePose's default; the stage-5 weights drifted past 0.1 d here
 ])
 def test_tracking_keeps_the_error_low_frame_after_frame(stub, server, video, demo_catalog, iterations):
     diameter = demo_catalog.info(OBJECT_ID).diameter
