@@ -142,13 +142,15 @@ def test_bench_pipeline_reports_every_stage_for_both_runtimes(tmp_path: Path) ->
     assert result.returncode == 0, f"{result.stdout}\n{result.stderr[-3000:]}"
     report = json.loads(out.read_text())
     stages = report["stages"]
+    # Every row is timed over the requested repeats.  How the times compare (N = 2 against
+    # N = 1, ORT against eager) is the benchmark's business: 2 repeats are too few to order them
+    # reliably on a busy machine (22.4 ms for N = 2 against 24.2 for N = 1 was seen in CI).
     for shared in ("decode", "decode_jpeg", "crop", "render"):
-        assert stages[shared]["shared"]["median_ms"] > 0
+        assert stages[shared]["shared"]["median_ms"] > 0 and stages[shared]["shared"]["runs"] == 2
     for stage in ("encode", "step", "projection", "end_to_end_N1", "end_to_end_N2"):
         for runtime in ("onnxruntime", "pytorch"):
-            assert stages[stage][runtime]["median_ms"] > 0 and stages[stage][runtime]["p90_ms"] > 0
-    # two steps cost more than one, end to end, in either runtime
-    assert stages["end_to_end_N2"]["onnxruntime"]["median_ms"] > stages["end_to_end_N1"]["onnxruntime"]["median_ms"]
+            row = stages[stage][runtime]
+            assert row["median_ms"] > 0 and row["p90_ms"] >= row["median_ms"] and row["runs"] == 2
     assert report["compute"]["encoder"]["gflop"] > report["compute"]["step"]["gflop"] > 0
     assert report["matmul_peak_gflops"] > 0 and not report["warnings"]
     assert "end-to-end N=2" in result.stdout and "decode JPEG" in result.stdout
