@@ -50,6 +50,7 @@ import numpy as np
 from model_export.evaluate import VISIBILITY_BINS, EvalConfig, SampleErrors, run, summarize
 from model_export.synth import FULL_IMAGE_KEYS, SHARD_KEYS, SynthConfig, generate_shards, synth_v1_config
 
+MAIN_LABEL = "GMFlow"  # the --model folder's label in tables and plots
 SET_SHARD_SIZE = 50  # small shards: a pool grows in small steps and a shard's images stay ~50 MB
 OCCLUSION_SEED = 3031
 NOISE_SEED = 4040
@@ -105,7 +106,7 @@ def parse_methods(methods: str, model: str, extra_models: Sequence[str], backend
     missing: list[dict] = []
     for name in [m.strip() for m in methods.split(",") if m.strip()]:
         if name == "gmflow":
-            specs.append(MethodSpec("GMFlow", "gmflow", model, backend, cap(0), model_variant(model)))
+            specs.append(MethodSpec(MAIN_LABEL, "gmflow", model, backend, cap(0), model_variant(model)))
         elif name == "classical":
             specs.append(MethodSpec("classical (DIS + PnP)", "classical", limit=cap(classical_samples),
                                     variant="baseline"))
@@ -585,23 +586,30 @@ def table_bop(reports: Sequence[dict], reports_n8: Sequence[dict]) -> str:
 
 def table_ablation(reports: Sequence[dict], noise: dict | None) -> str:
     """Tab. III: ADD recall (%) at 0.05 d and 0.1 d of the full model and its ablations at
-    N = 8, plus the paper's other rows that our data can reproduce."""
-    by_variant = {r.get("variant"): r for r in reports if r["config"]["method"] == "gmflow"}
+    N = 8, plus the paper's other rows that our data can reproduce.  Every learned model of a
+    variant gets a row: the ``--model`` one (labelled "GMFlow") first, then extra ones (e.g. a
+    fine-tune control next to fine-tuned ablations) as A0', A0'', ... with their labels."""
+    learned = [r for r in reports if r["config"]["method"] == "gmflow"]
+    learned.sort(key=lambda r: (r.get("label", r["name"]) != MAIN_LABEL, r.get("label", r["name"])))
     init = next((r for r in reports if r["config"]["method"] == "init"), None)
     rows = []
     cell = lambda r, thr, col: _fmt(r["add_recall_pct"][f"ADD-{thr}d all"].get(col))  # noqa: E731
     for row_id, title, variant in ABLATION_ROWS:
-        r = by_variant.get(variant)
-        values = [cell(r, 0.05, "N=8"), cell(r, 0.1, "N=8")] if r else ["not trained", "not trained"]
-        rows.append([row_id, title] + values)
+        matching = [r for r in learned if r.get("variant") == variant]
+        if not matching:
+            rows.append([row_id, title, "not trained", "not trained"])
+        for k, r in enumerate(matching):
+            label = r.get("label", r["name"])
+            rows.append([row_id + "′" * k, title if label == MAIN_LABEL else f"{title}: {label}",
+                         cell(r, 0.05, "N=8"), cell(r, 0.1, "N=8")])
+    full = next((r for r in learned if r.get("variant") == "full"), None)
     if init:
         rows.append(["D0", "initial poses, no refinement", cell(init, 0.05, "init"), cell(init, 0.1, "init")])
-    full_series = next((s for s in (noise or {}).get("series", []) if s["variant"] == "full"), None)
+    full_series = next((s for s in (noise or {}).get("series", []) if s["label"] == MAIN_LABEL), None)
     if full_series and 25 in noise["x"]:
         i = noise["x"].index(25)
         rows.append(["D2", "A0: initial rotation noise sigma 25° (noise sweep set)",
                      _fmt(full_series["recall"]["0.05d@N=8"][i]), _fmt(full_series["recall"]["0.1d@N=8"][i])])
-    full = by_variant.get("full")
     if full:
         rows.append(["E0", "A0: iterations 8 → 4", cell(full, 0.05, "N=4"), cell(full, 0.1, "N=4")])
     return markdown_table(["row", "method", "ADD-0.05d", "ADD-0.1d"], rows)

@@ -65,6 +65,39 @@ def load_checkpoint(path: str | Path, map_location: str = "cpu") -> dict:
     return torch.load(path, map_location=map_location, weights_only=True)
 
 
+def load_initial_weights(model: torch.nn.Module, source: dict[str, torch.Tensor]) -> dict[str, list[str]]:
+    """Start ``model`` from another checkpoint's weights, also across the paper's ablations.
+
+    Same-shaped tensors are copied.  A tensor whose input channels (dim 1) are fewer than the
+    source's keeps the source's leading channels: the inputs an ablation removes are appended
+    last (the GRU sees cat[hidden, context, motion, global motion], so B0 simply drops the
+    trailing global-motion channels).  Source tensors the model lacks (B0: the GMC modules)
+    are dropped and model tensors the source lacks keep their fresh initialisation; both are
+    reported.  Any other mismatch is an error naming the tensor.
+    """
+    target = model.state_dict()
+    report: dict[str, list[str]] = {"copied": [], "sliced": [], "dropped": [], "fresh": []}
+    merged = {}
+    for key, tensor in target.items():
+        if key not in source:
+            report["fresh"].append(key)
+            continue
+        src = source[key]
+        if src.shape == tensor.shape:
+            merged[key] = src
+            report["copied"].append(key)
+        elif (src.ndim == tensor.ndim >= 2 and src.shape[0] == tensor.shape[0] and src.shape[2:] == tensor.shape[2:]
+              and src.shape[1] > tensor.shape[1]):
+            merged[key] = src[:, :tensor.shape[1]].clone()
+            report["sliced"].append(key)
+        else:
+            raise ValueError(f"init weights: {key} has shape {tuple(src.shape)} in the source, "
+                             f"{tuple(tensor.shape)} in the model")
+    report["dropped"] = [key for key in source if key not in target]
+    model.load_state_dict(merged, strict=False)
+    return report
+
+
 def model_from_checkpoint(path: str | Path) -> tuple[GMFlow, dict]:
     ckpt = load_checkpoint(path)
     model = build_model(GMFlowConfig.from_dict(ckpt["model_config"]))
@@ -145,8 +178,10 @@ def train(tc: TrainConfig) -> Path:
         step = int(ckpt["step"])
         print(f"resumed from {last} at step {step}")
     elif tc.init_from:
-        model.load_state_dict(load_checkpoint(tc.init_from)["model"])
-        print(f"initialised from {tc.init_from}")
+        report = load_initial_weights(model, load_checkpoint(tc.init_from)["model"])
+        changed = {kind: len(keys) for kind, keys in report.items() if keys and kind != "copied"}
+        print(f"initialised from {tc.init_from} ({len(report['copied'])} tensors copied"
+              + "".join(f", {n} {kind}" for kind, n in changed.items()) + ")")
     train_model = torch.nn.parallel.DistributedDataParallel(model) if distributed else model
     data = ShardDataset(tc.data)
     val = ShardDataset(Path(tc.val), max_samples=tc.val_samples) if tc.val else None

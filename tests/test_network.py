@@ -13,6 +13,7 @@ import torch.nn.functional as F
 from model_export import network as net
 from model_export import torch_geometry as tg
 from model_export.losses import sequence_loss
+from model_export.train import load_initial_weights
 
 BATCH = 2
 
@@ -258,6 +259,39 @@ def test_ablations_build_and_run(overrides):
         assert model.step.gru.z1.in_channels == cfg.hidden_dim + cfg.context_dim + cfg.motion_dim
     if not cfg.shape_constraint:  # C0: the next lookup uses the intermediate flow itself
         torch.testing.assert_close(out.query_flows[1], out.flows_inter[0], atol=0, rtol=0)
+
+
+def test_b0_started_from_full_weights_is_the_full_model_with_its_global_motion_cut(cfg):
+    """The B0 fine-tune starts from the full model's weights: the GRU keeps its hidden, context
+    and motion input channels and loses the global-motion ones.  Zeroing exactly those channels
+    in the full model must give B0's output, so the slice is the right one."""
+    torch.manual_seed(11)
+    full = net.build_model(cfg).eval()
+    _nudge_pose_head(full)
+    b0 = net.build_model(net.gmflow_tiny(use_gmc=False)).eval()
+    report = load_initial_weights(b0, full.state_dict())
+    assert not report["fresh"]
+    assert sorted(report["sliced"]) == sorted(f"step.gru.{g}{k}.weight" for g in "zrq" for k in "12")
+    assert report["dropped"] and all(".gmc" in key for key in report["dropped"])
+    kept = cfg.hidden_dim + cfg.context_dim + cfg.motion_dim
+    with torch.no_grad():
+        for conv in (full.step.gru.z1, full.step.gru.r1, full.step.gru.q1,
+                     full.step.gru.z2, full.step.gru.r2, full.step.gru.q2):
+            conv.weight[:, kept:] = 0.0
+    target, render = _images(cfg)
+    scene = _scene(cfg)
+    with torch.no_grad():
+        a = full(target, render, scene["depth"], scene["K"], scene["pose"], num_iterations=2)
+        b = b0(target, render, scene["depth"], scene["K"], scene["pose"], num_iterations=2)
+    for pose_a, pose_b in zip(a.poses, b.poses):
+        torch.testing.assert_close(pose_a, pose_b)
+    torch.testing.assert_close(a.flows_inter[-1], b.flows_inter[-1])
+
+
+def test_initial_weights_of_another_size_are_refused_by_name(cfg):
+    small = net.build_model(net.gmflow_small())
+    with pytest.raises(ValueError, match=r"init weights: encoder\."):
+        load_initial_weights(net.build_model(cfg), small.state_dict())
 
 
 # ----------------------------------------------------------------------------- training

@@ -291,6 +291,23 @@ def test_results_tables_are_filled_from_the_reports(swept, tmp_path) -> None:
     assert results_md.read_text() == text  # idempotent: the blocks are replaced, not appended
 
 
+def _report(label: str, variant: str, add01_n8: float) -> dict:
+    recall = {f"ADD-{thr}d all": {"N=4": (add01_n8 - 2) * thr / 0.1, "N=8": add01_n8 * thr / 0.1} for thr in (0.05, 0.1)}
+    return {"name": label.lower(), "label": label, "variant": variant, "config": {"method": "gmflow"},
+            "add_recall_pct": recall}
+
+
+def test_ablation_table_lists_every_learned_model_of_a_variant_shipped_one_first() -> None:
+    reports = [_report("B0 no GMC", "no_gmc", 40.0), _report("A0 control", "full", 45.0),
+               _report(sweeps.MAIN_LABEL, "full", 50.0)]
+    rows = sweeps.table_ablation(reports, None).splitlines()[2:]
+    assert rows[0].startswith("| A0 | GMFlow (full) | 25.0 | 50.0 |")
+    assert rows[1].startswith("| A0′ | GMFlow (full): A0 control | 22.5 | 45.0 |")
+    assert rows[2].startswith("| B0 | A0 → no Global Motion Capture: B0 no GMC | 20.0 | 40.0 |")
+    assert rows[3] == "| C0 | A0 → no shape constraint on the flow | not trained | not trained |"
+    assert rows[4] == "| E0 | A0: iterations 8 → 4 | 24.0 | 48.0 |"  # E0 is the shipped model at N = 4
+
+
 # ----------------------------------------------------------------------------- qualitative figure
 
 

@@ -1,0 +1,98 @@
+"""``python -m model_export.compare``: is one refiner really better than another on the same samples?
+
+    python -m model_export.compare models/ablations/gmflow-small-control/eval-synth-v1 \\
+        models/ablations/gmflow-small-nogmc/eval-synth-v1 --iterations 4,8
+
+Both inputs are per-sample error files of the *same* set, in the same sample order: an
+evaluation folder (``model_export.evaluate`` writes ``errors.npz`` there) or an ``.npz`` of the
+same layout (the sweeps' cache files under ``data/sweeps/cache/``).  ``add`` holds one column
+per iteration count, column 0 the initial pose and column N the pose after N iterations.
+
+Recall differences of a few points on a few hundred samples are within sampling noise, and
+two recalls measured on the same samples are not independent.  So, for all samples and for
+each visible-fraction bin, this prints both recalls, the discordant pairs (samples that only A,
+or only B, gets below the ADD threshold) and the exact two-sided McNemar p-value: the binomial
+probability of a split at least that uneven if A and B were equally good.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+import numpy as np
+
+from model_export.evaluate import VISIBILITY_BINS
+
+
+def load_errors(path: str | Path) -> dict[str, np.ndarray]:
+    path = Path(path)
+    if path.is_dir():
+        path = path / "errors.npz"
+    with np.load(path) as z:
+        missing = [k for k in ("add", "diameter", "visib") if k not in z.files]
+        if missing:
+            raise ValueError(f"{path}: no {', '.join(missing)} (not an evaluation errors file)")
+        return {k: z[k] for k in ("add", "diameter", "visib")}
+
+
+def mcnemar_exact(only_a: int, only_b: int) -> float:
+    """Two-sided exact McNemar p-value: under H0 each discordant pair is A's with probability 1/2."""
+    n = only_a + only_b
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, i) for i in range(min(only_a, only_b) + 1)) / 2.0**n
+    return min(1.0, 2.0 * tail)
+
+
+def paired_rows(a: dict[str, np.ndarray], b: dict[str, np.ndarray], iterations: int,
+                threshold: float = 0.1) -> list[dict]:
+    """One row per subset (all, then the visible-fraction bins) at N = ``iterations``."""
+    if a["add"].shape[0] != b["add"].shape[0] or not np.allclose(a["diameter"], b["diameter"]) \
+            or not np.allclose(a["visib"], b["visib"]):
+        raise ValueError("the two error files are not of the same samples (count, diameters or visibility differ)")
+    for name, e in (("A", a), ("B", b)):
+        if e["add"].shape[1] <= iterations:
+            raise ValueError(f"{name} has no N={iterations} column (evaluated up to N={e['add'].shape[1] - 1})")
+    ok_a = a["add"][:, iterations] < threshold * a["diameter"]
+    ok_b = b["add"][:, iterations] < threshold * b["diameter"]
+    subsets = [("all", np.ones(len(ok_a), bool))]
+    subsets += [(name, (a["visib"] >= lo) & (a["visib"] < hi)) for name, lo, hi in VISIBILITY_BINS]
+    rows = []
+    for name, sel in subsets:
+        only_a, only_b = int(np.sum(ok_a[sel] & ~ok_b[sel])), int(np.sum(~ok_a[sel] & ok_b[sel]))
+        n = int(sel.sum())
+        rows.append({"subset": name, "samples": n, "N": iterations,
+                     "recall_a": 100.0 * float(ok_a[sel].mean()) if n else None,
+                     "recall_b": 100.0 * float(ok_b[sel].mean()) if n else None,
+                     "only_a": only_a, "only_b": only_b, "p": mcnemar_exact(only_a, only_b)})
+    return rows
+
+
+def markdown(rows: list[dict], label_a: str, label_b: str, threshold: float) -> str:
+    fmt = lambda x: "n/a" if x is None else f"{x:.1f}"  # noqa: E731
+    fmt_p = lambda p: "< 0.001" if p < 0.001 else f"{p:.3f}"  # noqa: E731
+    lines = [f"| subset | N | samples | {label_a} ADD-{threshold}d | {label_b} ADD-{threshold}d | only {label_a} "
+             f"| only {label_b} | McNemar p |", "|---|---|---|---|---|---|---|---|"]
+    lines += [f"| {r['subset']} | {r['N']} | {r['samples']} | {fmt(r['recall_a'])} | {fmt(r['recall_b'])} | "
+              f"{r['only_a']} | {r['only_b']} | {fmt_p(r['p'])} |" for r in rows]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("a", help="evaluation folder or errors .npz of method A")
+    parser.add_argument("b", help="the same for method B, on the same samples")
+    parser.add_argument("--iterations", default="4", help="comma-separated N to compare at")
+    parser.add_argument("--threshold", type=float, default=0.1, help="ADD threshold in diameters")
+    parser.add_argument("--labels", default="A,B", help="two comma-separated column labels")
+    args = parser.parse_args(argv)
+    label_a, _, label_b = args.labels.partition(",")
+    a, b = load_errors(args.a), load_errors(args.b)
+    rows = [r for n in args.iterations.split(",") for r in paired_rows(a, b, int(n), args.threshold)]
+    print(markdown(rows, label_a, label_b or "B", args.threshold))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,33 @@
+#!/usr/bin/env bash
+# Re-measure every published number for the shipped model (and the ablations, when exported):
+# the synth-v1 evaluation report, the pipeline benchmark, the three sweeps (Fig. 5, 6a, 6b),
+# the qualitative figure, the service benchmark, and the docs/results.md tables they fill.
+#
+#   scripts/remeasure.sh [MODEL_DIR] [ABLATIONS_DIR]
+#
+# MODEL_DIR defaults to models/gmflow-small, ABLATIONS_DIR to models/ablations: the fine-tune
+# control (A0', the full model given the same extra steps as the ablations) in
+# gmflow-small-control, B0 in gmflow-small-nogmc, C0 in gmflow-small-noshape; a missing one is
+# reported as not trained.
+# Needs the dev venv (make venv-dev) and data/synth-v1; the sweep sets under data/sweeps/ are
+# generated on first use.  About 5 minutes on two cores with cached classical results; run it
+# with nothing else on the CPU, since the benchmarks time this machine.
+set -euo pipefail
+
+MODEL=${1:-models/gmflow-small}
+ABLATIONS=${2:-models/ablations}
+PY=${PY:-.venv/bin/python}
+EXTRA=(--extra-model "A0 +5k fine-tune (control)=$ABLATIONS/gmflow-small-control"
+       --extra-model "B0 no GMC (+5k fine-tune)=$ABLATIONS/gmflow-small-nogmc"
+       --extra-model "C0 no shape constraint (+5k fine-tune)=$ABLATIONS/gmflow-small-noshape")
+
+set -x
+"$PY" -m model_export.evaluate --model "$MODEL" --data data/synth-v1 --threads 2
+"$PY" -m service.cli bench pipeline --model "$MODEL" --threads 2 --json docs/results/bench_pipeline.json \
+    > docs/results/bench_pipeline.txt
+"$PY" -m model_export.sweeps --model "$MODEL" --sweeps iterations --methods gmflow,init "${EXTRA[@]}" \
+    --out docs/results --bench-json docs/results/bench_pipeline.json
+"$PY" -m model_export.sweeps --model "$MODEL" --sweeps occlusion,noise --methods gmflow,classical,init "${EXTRA[@]}" \
+    --samples-per-point 50 --classical-samples 270 --out docs/results --bench-json docs/results/bench_pipeline.json
+"$PY" -m model_export.figures --model "$MODEL" --out docs/results/qualitative.png
+"$PY" -m service.cli bench service --json docs/results/bench_service.json > docs/results/bench_service.txt
