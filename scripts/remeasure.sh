@@ -25,8 +25,8 @@ set -x
 "$PY" -m model_export.evaluate --model "$MODEL" --data data/synth-v1 --threads 2
 "$PY" -m service.cli bench pipeline --model "$MODEL" --threads 2 --json docs/results/bench_pipeline.json \
     > docs/results/bench_pipeline.txt
-"$PY" -m model_export.sweeps --model "$MODEL" --sweeps iterations --methods gmflow,init "${EXTRA[@]}" \
-    --out docs/results --bench-json docs/results/bench_pipeline.json
+"$PY" -m model_export.sweeps --model "$MODEL" --sweeps iterations --methods gmflow,classical,init "${EXTRA[@]}" \
+    --classical-samples 270 --out docs/results --bench-json docs/results/bench_pipeline.json
 "$PY" -m model_export.sweeps --model "$MODEL" --sweeps occlusion,noise --methods gmflow,classical,init "${EXTRA[@]}" \
     --samples-per-point 50 --classical-samples 270 --out docs/results --bench-json docs/results/bench_pipeline.json
 "$PY" -m model_export.figures --model "$MODEL" --out docs/results/qualitative.png
