@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from model_export.evaluate import VISIBILITY_BINS
+from model_export.sweeps import markdown_table
 
 
 def load_errors(path: str | Path) -> dict[str, np.ndarray]:
@@ -73,11 +74,10 @@ def paired_rows(a: dict[str, np.ndarray], b: dict[str, np.ndarray], iterations: 
 def markdown(rows: list[dict], label_a: str, label_b: str, threshold: float) -> str:
     fmt = lambda x: "n/a" if x is None else f"{x:.1f}"  # noqa: E731
     fmt_p = lambda p: "< 0.001" if p < 0.001 else f"{p:.3f}"  # noqa: E731
-    lines = [f"| subset | N | samples | {label_a} ADD-{threshold}d | {label_b} ADD-{threshold}d | only {label_a} "
-             f"| only {label_b} | McNemar p |", "|---|---|---|---|---|---|---|---|"]
-    lines += [f"| {r['subset']} | {r['N']} | {r['samples']} | {fmt(r['recall_a'])} | {fmt(r['recall_b'])} | "
-              f"{r['only_a']} | {r['only_b']} | {fmt_p(r['p'])} |" for r in rows]
-    return "\n".join(lines)
+    header = ["subset", "N", "samples", f"{label_a} ADD-{threshold}d", f"{label_b} ADD-{threshold}d",
+              f"only {label_a}", f"only {label_b}", "McNemar p"]
+    return markdown_table(header, [[r["subset"], r["N"], r["samples"], fmt(r["recall_a"]), fmt(r["recall_b"]),
+                                    r["only_a"], r["only_b"], fmt_p(r["p"])] for r in rows])
 
 
 def main(argv: list[str] | None = None) -> None:
