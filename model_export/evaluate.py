@@ -12,6 +12,10 @@ and reports, for the initial poses and for the refined poses at N = 1, 2, 4, 8:
   sets rebuild it from its seed; BOP sets read ``--meshes``, the dataset's models folder);
 - for objects with symmetries (BOP shards carry them), ADD-S instead of ADD and symmetric
   MSSD/MSPD;
+- the error budget: the median translation error per camera axis (x, y, depth z) in object
+  diameters, and the ADD-0.1d recall the same poses would reach with the true depth (each
+  translation slid along its viewing ray to the ground truth's z). RGB-only refiners see
+  depth only as the object's scale in the crop, so this is where they fail first;
 - the score's AUROC for separating correct (ADD < 0.1 d) from wrong refinements;
 - the time per refinement.
 
@@ -262,6 +266,16 @@ class SampleErrors:
     vsd: np.ndarray | None = None  # (S, 2, len(BOP_VSD_TAUS)): initial, default N; None = no scene depth
     symmetric: np.ndarray | None = None  # (S,) bool: ADD-S was used
     vsd_note: str = ""  # why VSD is missing, when it is
+    translation_err: np.ndarray | None = None  # (S, 1 + N_max, 3) metres: t - t_gt in the camera frame
+    add_true_depth: np.ndarray | None = None  # (S, 1 + N_max) metres: ADD(-S) of with_true_depth(pose, gt)
+
+
+def with_true_depth(pose: np.ndarray, pose_gt: np.ndarray) -> np.ndarray:
+    """``pose`` with its translation slid along its own viewing ray to the ground truth's depth:
+    the same image position and rotation, the depth error removed (the error-budget oracle)."""
+    out = pose.copy()
+    out[:3, 3] *= pose_gt[2, 3] / pose[2, 3]
+    return out
 
 
 def run(cfg: EvalConfig, progress: bool = True) -> SampleErrors:
@@ -275,6 +289,8 @@ def run(cfg: EvalConfig, progress: bool = True) -> SampleErrors:
         refiner.attach(data)
     add = np.zeros((n, 1 + n_max))
     rot = np.zeros((n, 1 + n_max))
+    trans = np.zeros((n, 1 + n_max, 3))
+    add_true_depth = np.zeros((n, 1 + n_max))
     mssd = np.zeros((n, 2))
     mspd = np.zeros((n, 2))
     scores = np.zeros(n)
@@ -313,6 +329,8 @@ def run(cfg: EvalConfig, progress: bool = True) -> SampleErrors:
             for k, pose in enumerate(trail):
                 add[i, k] = metrics.add_or_adds(pose, gt, pts, symmetric[i])
                 rot[i, k] = rotation_angle_deg(pose[:3, :3], gt[:3, :3])
+                trans[i, k] = pose[:3, 3] - gt[:3, 3]
+                add_true_depth[i, k] = metrics.add_or_adds(with_true_depth(pose, gt), gt, pts, symmetric[i])
             final[i] = trail[cfg.default_iterations]
             ends = [trail[0], trail[cfg.default_iterations]]
             for c, pose in enumerate(ends):
@@ -326,7 +344,7 @@ def run(cfg: EvalConfig, progress: bool = True) -> SampleErrors:
             owner.close()
     return SampleErrors(add, rot, mssd, mspd, scores, data["diameter"].astype(np.float64),
                         data["visib_fract"].astype(np.float64), data["shape_seed"], seconds / max(n, 1), final,
-                        vsd, symmetric, vsd_note)
+                        vsd, symmetric, vsd_note, trans, add_true_depth)
 
 
 def auroc(scores: np.ndarray, positive: np.ndarray) -> float:
@@ -381,6 +399,7 @@ def summarize(err: SampleErrors, cfg: EvalConfig) -> dict:
         "median_rotation_error_deg": {col: round(float(np.median(err.rot_deg[:, k])), 3) for col, k in columns.items()},
         "median_add_over_diameter": {col: round(float(np.median(err.add[:, k] / err.diameter)), 4)
                                      for col, k in columns.items()},
+        "error_budget": error_budget(err, columns, bins),
         "bop": bop,
         "bop_note": "AR = mean(AR_VSD, AR_MSSD, AR_MSPD)" if err.vsd is not None else (err.vsd_note or "no VSD"),
         "symmetric_samples": int(err.symmetric.sum()) if err.symmetric is not None else 0,
@@ -388,6 +407,29 @@ def summarize(err: SampleErrors, cfg: EvalConfig) -> dict:
         "seconds_per_refinement": round(err.seconds, 5),
         "seconds_note": f"wall time of the refiner per sample at batch {cfg.batch_size}, {cfg.threads} threads, "
                         f"N={max(cfg.iterations)} (crop and render excluded: see gmflow bench)",
+    }
+
+
+def error_budget(err: SampleErrors, columns: dict[str, int], bins: dict[str, np.ndarray]) -> dict:
+    """Where the ADD failures come from: per-axis median translation error (in diameters), how
+    many failures have a depth error of 0.1 d or more, and the recall with the true depth."""
+    if err.translation_err is None or err.add_true_depth is None:
+        return {}
+    true_depth = {}
+    for bin_name, sel in bins.items():
+        true_depth[f"ADD-0.1d {bin_name}"] = {
+            col: round(100 * float((err.add_true_depth[sel, k] < 0.1 * err.diameter[sel]).mean()), 2)
+            if sel.any() else float("nan") for col, k in columns.items()} | {"count": int(sel.sum())}
+    axis_err = np.abs(err.translation_err) / err.diameter[:, None, None]  # (S, 1 + N_max, 3) in diameters
+    failed = err.add >= 0.1 * err.diameter[:, None]  # (S, 1 + N_max)
+    return {
+        "median_translation_error_over_diameter": {
+            col: dict(zip("xyz", (round(float(v), 4) for v in np.median(axis_err[:, k], axis=0))))
+            for col, k in columns.items()},
+        "failures": {col: int(failed[:, k].sum()) for col, k in columns.items()},
+        "failures_with_depth_error_over_0.1d": {col: int((failed[:, k] & (axis_err[:, k, 2] >= 0.1)).sum())
+                                                for col, k in columns.items()},
+        "add_recall_with_true_depth_pct": true_depth,
     }
 
 
@@ -402,6 +444,16 @@ def markdown(report: dict) -> str:
     lines.append("| ADD-0.1d mean over objects | " + " | ".join(str(po.get(c, "")) for c in cols) + " |")
     rot = report["median_rotation_error_deg"]
     lines.append("| median rotation error (deg) | " + " | ".join(str(rot.get(c, "")) for c in cols) + " |")
+    budget = report.get("error_budget") or {}
+    if budget:
+        trans = budget["median_translation_error_over_diameter"]
+        lines.append("| median \\|Δx\\| / \\|Δy\\| / \\|Δz\\| (d) | " + " | ".join(
+            " / ".join(f"{trans[c][a]:.3f}" for a in "xyz") if c in trans else "" for c in cols) + " |")
+        fails, deep = budget["failures"], budget["failures_with_depth_error_over_0.1d"]
+        lines.append("| ADD-0.1d failures (\\|Δz\\| ≥ 0.1 d among them) | " + " | ".join(
+            f"{fails[c]} ({deep[c]})" if c in fails else "" for c in cols) + " |")
+        for metric, row in budget["add_recall_with_true_depth_pct"].items():
+            lines.append(f"| {metric}, true depth | " + " | ".join(str(row[c]) for c in cols) + " |")
     bop = "; ".join(f"{k}: " + ", ".join(f"{m} {v}" for m, v in row.items()) for k, row in report["bop"].items())
     lines += ["", f"BOP ({report['bop_note']}; {report['symmetric_samples']} samples of symmetric objects "
               f"scored with ADD-S): {bop}",
@@ -435,7 +487,8 @@ def evaluate(cfg: EvalConfig, progress: bool = True, command: str = "") -> dict:
     write_bop_csv(out / "bop_results.csv", err)
     extra = {} if err.vsd is None else {"vsd": err.vsd}
     np.savez_compressed(out / "errors.npz", add=err.add, rot_deg=err.rot_deg, score=err.score,
-                        diameter=err.diameter, visib=err.visib, object_id=err.object_id, **extra)
+                        diameter=err.diameter, visib=err.visib, object_id=err.object_id,
+                        translation_err=err.translation_err, add_true_depth=err.add_true_depth, **extra)
     report["out"] = str(out)
     return report
 

@@ -308,7 +308,8 @@ def fingerprint(cfg: EvalConfig, spec: MethodSpec) -> str:
 
 
 ERROR_FIELDS = ("add", "rot_deg", "mssd", "mspd", "score", "diameter", "visib", "object_id", "poses")
-OPTIONAL_ERROR_FIELDS = ("vsd", "symmetric")  # None when the set has no scene depth / symmetries
+OPTIONAL_ERROR_FIELDS = ("vsd", "symmetric", "translation_err", "add_true_depth")  # None: no scene depth /
+# symmetries, or a cache written before the error budget existed
 
 
 def evaluate_cached(spec: MethodSpec, data: Path, iterations: Sequence[int], default_iterations: int,

@@ -104,3 +104,35 @@ def test_shard_symmetries_drop_the_identity_padding():
     np.testing.assert_allclose(syms[0], np.eye(4))
     np.testing.assert_allclose(syms[1], flip)
     assert len(ev.shard_symmetries(np.tile(np.eye(4), (8, 1, 1)))) == 1  # no symmetry: ADD, not ADD-S
+
+
+def test_with_true_depth_keeps_the_rotation_and_the_viewing_ray():
+    gt = make_pose(np.eye(3), [0.05, -0.02, 0.80])
+    pose = make_pose(np.diag([1.0, -1.0, -1.0]), [0.06, -0.03, 0.90])
+    fixed = ev.with_true_depth(pose, gt)
+    assert fixed[2, 3] == pytest.approx(0.80)
+    np.testing.assert_allclose(fixed[:2, 3] / fixed[2, 3], pose[:2, 3] / pose[2, 3])  # same image position
+    np.testing.assert_allclose(fixed[:3, :3], pose[:3, :3])
+    along_ray = make_pose(gt[:3, :3], gt[:3, 3] * 1.1)  # only a depth error
+    np.testing.assert_allclose(ev.with_true_depth(along_ray, gt), gt, atol=1e-12)
+
+
+def test_the_error_budget_of_the_initial_poses_matches_a_direct_computation(tiny_set, tmp_path):
+    cfg = ev.EvalConfig(data=str(tiny_set), method="init", iterations=(1,), default_iterations=1, out=str(tmp_path))
+    report = ev.evaluate(cfg, progress=False)
+    data = ev.load_benchmark(tiny_set)
+    p0, gt = data["pose_init"].astype(np.float64), data["pose_gt"].astype(np.float64)
+    pts, d = data["points"].astype(np.float64), data["diameter"].astype(np.float64)
+    dt = np.abs(p0[:, :3, 3] - gt[:, :3, 3]) / d[:, None]
+    budget = report["error_budget"]
+    for axis, column in zip("xyz", dt.T):
+        assert budget["median_translation_error_over_diameter"]["init"][axis] == pytest.approx(np.median(column), abs=1e-4)
+    add = np.array([metrics.add(p, g, x) for p, g, x in zip(p0, gt, pts)])
+    add_true_z = np.array([metrics.add(ev.with_true_depth(p, g), g, x) for p, g, x in zip(p0, gt, pts)])
+    assert budget["failures"]["init"] == int((add >= 0.1 * d).sum())
+    assert budget["failures_with_depth_error_over_0.1d"]["init"] == int(((add >= 0.1 * d) & (dt[:, 2] >= 0.1)).sum())
+    assert budget["add_recall_with_true_depth_pct"]["ADD-0.1d all"]["init"] == pytest.approx(
+        100 * np.mean(add_true_z < 0.1 * d), abs=0.01)
+    errors = np.load(tmp_path / "errors.npz")
+    np.testing.assert_allclose(errors["translation_err"][:, 0], p0[:, :3, 3] - gt[:, :3, 3], atol=1e-9)
+    assert "true depth" in (tmp_path / "report.md").read_text()
