@@ -258,14 +258,19 @@ def stage_functions(pipeline, torch_side: TorchRefiner, case: Case) -> dict[str,
     }
 
 
-def end_to_end_functions(pipeline, torch_side: TorchRefiner, case: Case, iterations: int) -> dict[str, Callable[[], object]]:
+def end_to_end_functions(pipeline, torch_side: TorchRefiner | None, case: Case, iterations: int,
+                         passes: int = 1) -> dict[str, Callable[[], object]]:
+    """The service path (decode -> pipeline.refine) and, given ``torch_side``, its eager twin."""
     from service.images import decode_encoded  # noqa: PLC0415
 
     def onnx():
         image = decode_encoded(case.png, MAX_IMAGE_PIXELS)
-        return pipeline.refine(image, case.K, [case.target], iterations)
+        return pipeline.refine(image, case.K, [case.target], iterations, passes=passes)
 
-    return {"onnxruntime": onnx, "pytorch": lambda: torch_side.refine(case.png, case.K, case.target, iterations)}
+    fns = {"onnxruntime": onnx}
+    if torch_side is not None:
+        fns["pytorch"] = lambda: torch_side.refine(case.png, case.K, case.target, iterations)
+    return fns
 
 
 # ----------------------------------------------------------------------------- ORT profile
@@ -317,10 +322,10 @@ def format_report(result: dict) -> str:
              f"  {'':22s} {'median':>10s}{'p90':>10s} {'median':>10s}{'p90':>10s}"]
     for key, row in result["stages"].items():
         ort_row, pt_row = row.get("onnxruntime", row.get("shared")), row.get("pytorch", row.get("shared"))
-        ratio = f"{pt_row['median_ms'] / ort_row['median_ms']:11.2f}x" if "shared" not in row else f"{'-':>12s}"
-        label = ROW_LABELS.get(key, key.replace("end_to_end_N", "end-to-end N="))
-        lines.append(f"  {label:22s} {ort_row['median_ms']:10.2f}{ort_row['p90_ms']:10.2f} "
-                     f"{pt_row['median_ms']:10.2f}{pt_row['p90_ms']:10.2f} {ratio}")
+        ratio = f"{pt_row['median_ms'] / ort_row['median_ms']:11.2f}x" if pt_row and "shared" not in row else f"{'-':>12s}"
+        label = ROW_LABELS.get(key, key.replace("end_to_end_N", "end-to-end N=").replace("_passes", ", passes "))
+        eager = f"{pt_row['median_ms']:10.2f}{pt_row['p90_ms']:10.2f}" if pt_row else f"{'-':>10s}{'-':>10s}"
+        lines.append(f"  {label:22s} {ort_row['median_ms']:10.2f}{ort_row['p90_ms']:10.2f} {eager} {ratio}")
     peak = result["matmul_peak_gflops"]
     lines += ["", f"Compute ({result['flops_method']}):",
               f"  {'graph':10s} {'GFLOP':>8s} {'ORT GFLOP/s':>12s} {'% peak':>7s} {'eager GFLOP/s':>14s} {'% peak':>7s}"]
@@ -362,6 +367,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--objects", type=Path, default=Path(defaults.objects), help="objects folder for the scene")
     p.add_argument("--threads", type=int, default=2, help="intra-op threads of both runtimes and of the matmul peak")
     p.add_argument("--iterations", type=int, nargs="+", default=[4, 8], help="N of the end-to-end rows")
+    p.add_argument("--passes", type=int, nargs="*", default=[2, 3],
+                   help="render-and-refine passes of the extra end-to-end rows (service path only, N = the first --iterations)")
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--seed", type=int, default=0, help="scene seed")
@@ -417,6 +424,10 @@ def run(args: argparse.Namespace) -> int:
     for n in args.iterations:
         samples = time_alternating(end_to_end_functions(pipeline, torch_side, case, n), args.repeats, args.warmup)
         stages[f"end_to_end_N{n}"] = {runtime: summarize(s) for runtime, s in samples.items()}
+    for p in (p for p in args.passes if p > 1):  # the service's multi-pass mode; PyTorch has no renderer loop
+        samples = time_alternating(end_to_end_functions(pipeline, None, case, args.iterations[0], p),
+                                   args.repeats, args.warmup)
+        stages[f"end_to_end_N{args.iterations[0]}_passes{p}"] = {runtime: summarize(s) for runtime, s in samples.items()}
 
     fns = stage_functions(pipeline, torch_side, case)
     compute = {}

@@ -363,22 +363,16 @@ class ShardClassicalRefiner:
     """
 
     def __init__(self, config: ClassicalConfig | None = None, max_meshes: int = 64) -> None:
+        from model_export.evaluate import ShardImages  # noqa: PLC0415
+
         self.config = config or ClassicalConfig()
         self.max_meshes = max_meshes
         self._refiner: ClassicalRefiner | None = None
         self._shapes: ShapeCache | None = None
-        self._locations: list[tuple[str, int]] = []  # global sample index -> (shard path, index in shard)
-        self._images: tuple[str, np.ndarray] | None = None  # the one shard whose images are loaded
+        self._images = ShardImages("the classical baseline")
 
     def attach(self, data: dict[str, np.ndarray]) -> None:
-        self._locations = []
-        for path in data["_shards"]:
-            with np.load(str(path)) as shard:
-                if "image" not in shard.files:
-                    raise ValueError(f"{path} has no full images: the classical baseline needs shards written "
-                                     "with them (python -m model_export.synth --split synth-v1)")
-                count = len(shard["diameter"])
-            self._locations += [(str(path), i) for i in range(count)]
+        self._images.attach(data)
 
     def refine(self, batch: dict[str, np.ndarray], iterations: int) -> tuple[list[np.ndarray], np.ndarray]:
         """Poses after each of ``iterations`` steps, each (B, 4, 4), and scores (B,): the final
@@ -388,7 +382,7 @@ class ShardClassicalRefiner:
         for j, index in enumerate(batch["index"]):
             obj = RigidObject(key=int(batch["shape_seed"][j]), mesh=self._mesh(int(batch["shape_seed"][j])),
                               points=batch["points"][j].astype(np.float64), diameter=float(batch["diameter"][j]))
-            _, info = refiner.refine_object(self._image(int(index)), batch["K"][j].astype(np.float64), obj,
+            _, info = refiner.refine_object(self._images[int(index)], batch["K"][j].astype(np.float64), obj,
                                             batch["pose_init"][j].astype(np.float64), iterations)
             traces.append(info.trace)
             scores.append(info.final_alignment)
@@ -409,15 +403,6 @@ class ShardClassicalRefiner:
 
             self._shapes = ShapeCache(self.max_meshes)
         return self._shapes.get(shape_seed)
-
-    def _image(self, index: int) -> np.ndarray:
-        if not self._locations:
-            raise RuntimeError("call attach(data) before refine")
-        path, local = self._locations[index]
-        if self._images is None or self._images[0] != path:
-            with np.load(path) as shard:
-                self._images = (path, shard["image"])
-        return self._images[1][local]
 
     def close(self) -> None:
         if self._refiner is not None:

@@ -25,6 +25,10 @@ The refiners:
   (``service.pipeline.RefinementPipeline.iterate``) on the exported model folder, fed the
   benchmark's crops and renders (the same crop and render the service computes, see
   ``model_export.synth``), in batches;
+- ``gmflow`` with ``--passes P`` (onnx): P render-and-refine passes, each of the default N
+  steps; passes after the first crop and render at the last refined pose from the set's full
+  images, through the service's ``RefinementPipeline.another_pass``.  The report's columns are
+  then the passes (``pass=1`` is the plain single-render result) instead of N;
 - ``gmflow`` with ``--backend torch``: the PyTorch model of a checkpoint;
 - ``classical``: OpenCV render-and-compare (DIS flow + PnP, ``model_export.classical``);
 - ``init``: the initial poses, unchanged.
@@ -39,6 +43,7 @@ import json
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Protocol
 
 import numpy as np
@@ -70,6 +75,18 @@ class EvalConfig:
     out: str = ""  # default: <model>/eval-<data name>[-<method>]
     name: str = ""  # label in the report
     meshes: str = ""  # BOP sets: the dataset's models folder (VSD, exact symmetries); synth sets need none
+    passes: int = 1  # gmflow/onnx: render-and-refine passes of default_iterations steps each
+
+    def columns(self) -> dict[str, int]:
+        """Report column -> index into each sample's trail of poses (0 = the initial pose)."""
+        if self.passes > 1:
+            return {"init": 0, **{f"pass={p}": p for p in range(1, self.passes + 1)}}
+        return {"init": 0, **{f"N={k}": k for k in self.iterations}}
+
+    @property
+    def default_column(self) -> str:
+        """The column that the headline, BOP metrics and AUROC use."""
+        return f"pass={self.passes}" if self.passes > 1 else f"N={self.default_iterations}"
 
 
 class BatchRefiner(Protocol):
@@ -96,6 +113,92 @@ class OnnxGMFlow:
         results, _, _ = self.pipeline.iterate(prepared, iterations, return_trace=True)
         poses = [np.stack([r.trace[k] for r in results]) for k in range(iterations)]
         return poses, np.array([r.score for r in results])
+
+
+class ShardImages:
+    """The full camera images of a benchmark's shards, by global sample index, one shard in
+    memory at a time (all of synth-v1's would be ~550 MB)."""
+
+    def __init__(self, user: str) -> None:
+        self.user = user  # who needs them, for the error message
+        self._locations: list[tuple[str, int]] = []  # global sample index -> (shard path, index in shard)
+        self._loaded: tuple[str, np.ndarray] | None = None
+
+    def attach(self, data: dict[str, np.ndarray]) -> None:
+        self._locations = []
+        for path in data["_shards"]:
+            with np.load(str(path)) as shard:
+                if "image" not in shard.files:
+                    raise ValueError(f"{path} has no full images: {self.user} needs shards written with them "
+                                     "(python -m model_export.synth --split synth-v1)")
+                count = len(shard["diameter"])
+            self._locations += [(str(path), i) for i in range(count)]
+
+    def __getitem__(self, index: int) -> np.ndarray:
+        if not self._locations:
+            raise RuntimeError("call attach(data) first")
+        path, local = self._locations[index]
+        if self._loaded is None or self._loaded[0] != path:
+            with np.load(path) as shard:
+                self._loaded = (path, shard["image"])
+        return self._loaded[1][local]
+
+
+class BenchmarkObjects:
+    """The pipeline's catalog interface (``get(object_id)``) over a benchmark's objects: the mesh
+    from the object source, the crop points from the benchmark's samples."""
+
+    def __init__(self, objects: "ProceduralObjects | CatalogObjects") -> None:
+        self.objects = objects
+        self._models: dict[str, SimpleNamespace] = {}
+
+    def register(self, object_id: int, points: np.ndarray) -> str:
+        key = str(object_id)
+        if key not in self._models:
+            mesh = self.objects.mesh(object_id)
+            lo, hi = mesh.bounds
+            corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+            self._models[key] = SimpleNamespace(mesh=mesh, points=points, bbox_corners=corners)
+        return key
+
+    def get(self, object_id: str) -> SimpleNamespace:
+        return self._models[object_id]
+
+
+class OnnxGMFlowPasses(OnnxGMFlow):
+    """The service's multi-pass refinement: pass 1 on the benchmark's crop and render (as
+    :class:`OnnxGMFlow`), then ``another_pass`` from the full image.  ``refine`` returns the pose
+    after each pass (each of ``steps`` iterations) instead of after each iteration."""
+
+    def __init__(self, model_dir: str, threads: int, steps: int, objects: "ProceduralObjects | CatalogObjects") -> None:
+        from service.rendering import RendererPool  # noqa: PLC0415
+
+        super().__init__(model_dir, threads)
+        self.steps = steps
+        self.pipeline.catalog = self.catalog = BenchmarkObjects(objects)
+        self.pipeline.renderers = RendererPool(self.model.spec.input_size, self.model.spec.input_size)
+        self.images = ShardImages("--passes")
+
+    def attach(self, data: dict[str, np.ndarray]) -> None:
+        self.images.attach(data)
+
+    def refine(self, batch: dict[str, np.ndarray], iterations: int) -> tuple[list[np.ndarray], np.ndarray]:
+        prepared = [prepare_rendered(RefineTarget(self.catalog.register(int(batch["shape_seed"][i]), batch["points"][i]),
+                                                  batch["pose_init"][i].astype(np.float64)),
+                                     batch["K_crop"][i].astype(np.float64), batch["target"][i], batch["source"][i],
+                                     batch["source_depth"][i])
+                    for i in range(len(batch["diameter"]))]
+        results, _, _ = self.pipeline.iterate(prepared, self.steps)
+        per_pass = [np.stack([r.pose for r in results])]
+        for _ in range(1, iterations):
+            for j, index in enumerate(batch["index"]):
+                results[j] = self.pipeline.another_pass(self.images[int(index)], batch["K"][j].astype(np.float64),
+                                                        [results[j]], self.steps)[0][0]
+            per_pass.append(np.stack([r.pose for r in results]))
+        return per_pass, np.array([r.score for r in results])
+
+    def close(self) -> None:
+        self.pipeline.renderers.close()
 
 
 class TorchGMFlow:
@@ -136,13 +239,19 @@ class InitialPoses:
         return [pose] * iterations, np.zeros(len(pose))
 
 
-def make_refiner(cfg: EvalConfig) -> BatchRefiner:
+def make_refiner(cfg: EvalConfig, objects: "ProceduralObjects | CatalogObjects | None" = None) -> BatchRefiner:
+    if cfg.passes > 1 and (cfg.method != "gmflow" or cfg.backend != "onnx"):
+        raise ValueError("--passes applies to --method gmflow --backend onnx (the service's loop) only")
     if cfg.method == "init":
         return InitialPoses()
     if cfg.method == "classical":
         from model_export.classical import ShardClassicalRefiner  # noqa: PLC0415
 
         return ShardClassicalRefiner()
+    if cfg.backend == "onnx" and cfg.passes > 1:
+        if objects is None:
+            raise ValueError("--passes renders the objects again: a BOP set needs --meshes (its models folder)")
+        return OnnxGMFlowPasses(cfg.model, cfg.threads, cfg.default_iterations, objects)
     if cfg.backend == "onnx":
         return OnnxGMFlow(cfg.model, cfg.threads)
     if cfg.backend == "torch":
@@ -282,10 +391,11 @@ def run(cfg: EvalConfig, progress: bool = True) -> SampleErrors:
     from tqdm import tqdm  # noqa: PLC0415
 
     data = load_benchmark(cfg.data, cfg.limit)
-    n_max = max(cfg.iterations)
+    n_max = max(cfg.columns().values())  # poses per sample after the initial one
     n = len(data["diameter"])
-    refiner = make_refiner(cfg)
-    if cfg.method == "classical":
+    objects = object_source(cfg, data)
+    refiner = make_refiner(cfg, objects)
+    if hasattr(refiner, "attach"):  # the refiners that work on the full images
         refiner.attach(data)
     add = np.zeros((n, 1 + n_max))
     rot = np.zeros((n, 1 + n_max))
@@ -297,7 +407,7 @@ def run(cfg: EvalConfig, progress: bool = True) -> SampleErrors:
     final = np.zeros((n, 4, 4))
     symmetric = np.zeros(n, dtype=bool)
     seconds = 0.0
-    objects = object_source(cfg, data)
+    default_index = cfg.columns()[cfg.default_column]
     vsd_scorer, vsd, vsd_note = None, None, ""
     if SCENE_DEPTH_KEY not in data:
         vsd_note = "the set stores no scene depth"
@@ -331,8 +441,8 @@ def run(cfg: EvalConfig, progress: bool = True) -> SampleErrors:
                 rot[i, k] = rotation_angle_deg(pose[:3, :3], gt[:3, :3])
                 trans[i, k] = pose[:3, 3] - gt[:3, 3]
                 add_true_depth[i, k] = metrics.add_or_adds(with_true_depth(pose, gt), gt, pts, symmetric[i])
-            final[i] = trail[cfg.default_iterations]
-            ends = [trail[0], trail[cfg.default_iterations]]
+            final[i] = trail[default_index]
+            ends = [trail[0], trail[default_index]]
             for c, pose in enumerate(ends):
                 mssd[i, c] = metrics.mssd(pose, gt, pts, syms)
                 mspd[i, c] = metrics.mspd(pose, gt, pts, K, syms)
@@ -359,7 +469,7 @@ def auroc(scores: np.ndarray, positive: np.ndarray) -> float:
 
 
 def summarize(err: SampleErrors, cfg: EvalConfig) -> dict:
-    columns = {"init": 0, **{f"N={k}": k for k in cfg.iterations}}
+    columns = cfg.columns()
     bins = {"all": np.ones(len(err.diameter), bool)}
     bins.update({name: (err.visib >= lo) & (err.visib < hi) for name, lo, hi in VISIBILITY_BINS})
     table: dict[str, dict] = {}
@@ -376,10 +486,10 @@ def summarize(err: SampleErrors, cfg: EvalConfig) -> dict:
         recalls = [float((err.add[err.object_id == o, k] < 0.1 * err.diameter[err.object_id == o]).mean())
                    for o in np.unique(err.object_id)]
         per_object[col] = round(100 * float(np.mean(recalls)), 2)
-    n_def = cfg.default_iterations
+    n_def = columns[cfg.default_column]
     correct = err.add[:, n_def] < 0.1 * err.diameter
     bop = {}
-    for c, label in enumerate(("init", f"N={n_def}")):
+    for c, label in enumerate(("init", cfg.default_column)):
         ar = {
             "AR_MSSD": 100 * metrics.recall(err.mssd[:, c] / err.diameter, metrics.BOP_MSSD_THRESHOLDS),
             "AR_MSPD": 100 * metrics.recall(err.mspd[:, c], metrics.BOP_MSPD_THRESHOLDS),
@@ -406,7 +516,9 @@ def summarize(err: SampleErrors, cfg: EvalConfig) -> dict:
         "score_auroc_add01": None if cfg.method != "gmflow" else round(auroc(err.score, correct), 4),
         "seconds_per_refinement": round(err.seconds, 5),
         "seconds_note": f"wall time of the refiner per sample at batch {cfg.batch_size}, {cfg.threads} threads, "
-                        f"N={max(cfg.iterations)} (crop and render excluded: see gmflow bench)",
+                        + (f"{cfg.passes} passes of N={cfg.default_iterations} (the first pass's crop and render "
+                           "excluded, the others' included)" if cfg.passes > 1 else
+                           f"N={max(cfg.iterations)} (crop and render excluded: see gmflow bench)"),
     }
 
 
@@ -480,6 +592,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True, command: str = "") -> dict:
     report["command"] = command
     suffix = "" if cfg.method == "gmflow" and cfg.backend == "onnx" else "-" + cfg.method + (
         f"-{cfg.backend}" if cfg.method == "gmflow" else "")
+    suffix += f"-passes{cfg.passes}" if cfg.passes > 1 else ""
     out = Path(cfg.out or Path(cfg.model) / f"eval-{Path(cfg.data).name}{suffix}")
     out.mkdir(parents=True, exist_ok=True)
     (out / "report.json").write_text(json.dumps(report, indent=1))
@@ -511,11 +624,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", default="", help="report folder (default <model>/eval-<data>)")
     parser.add_argument("--name", default="")
     parser.add_argument("--meshes", default="", help="BOP sets: the dataset's models folder (for VSD)")
+    parser.add_argument("--passes", type=int, default=1,
+                        help="render-and-refine passes of --default-iterations steps (gmflow/onnx; needs full images)")
     args = parser.parse_args(argv)
     cfg = EvalConfig(data=args.data, model=args.model, method=args.method, backend=args.backend,
                      checkpoint=args.checkpoint, iterations=tuple(int(x) for x in args.iterations.split(",")),
                      default_iterations=args.default_iterations, batch_size=args.batch_size, limit=args.limit,
-                     threads=args.threads, out=args.out, name=args.name, meshes=args.meshes)
+                     threads=args.threads, out=args.out, name=args.name, meshes=args.meshes, passes=args.passes)
     report = evaluate(cfg, command="python -m model_export.evaluate " + " ".join(argv if argv is not None else sys.argv[1:]))
     print(markdown(report))
     print(f"wrote {report['out']}")

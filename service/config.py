@@ -35,6 +35,10 @@ class ServerConfig:
     # TrackPose's default when TrackStart.iterations is 0.  Each frame starts from the previous
     # result, so a frame's residual error carries into the next: tracking pays for more steps.
     track_iterations: int = 8
+    # Render-and-refine passes when a request leaves `passes` 0.  1 is the paper's one render
+    # per request; each more pass re-renders at the refined pose (see README: accuracy vs latency).
+    default_passes: int = 1
+    max_passes: int = 4
     max_message_mb: int = 16  # gRPC receive limit; bigger messages are refused before decoding
     max_image_pixels: int = 4096 * 4096
     max_objects_per_request: int = 16

@@ -101,4 +101,5 @@ def target_from(object_id: str, pose: pb.Pose, id_field: str, pose_field: str) -
 
 def result_to_object(result: RefinementResult) -> pb.RefinedObject:
     return pb.RefinedObject(object_id=result.object_id, pose=pose_to_proto(result.pose),
-                            trace=[pose_to_proto(p) for p in result.trace], score=result.score)
+                            trace=[pose_to_proto(p) for p in result.trace], score=result.score,
+                            passes_run=result.passes)

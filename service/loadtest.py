@@ -312,6 +312,19 @@ class RequestSet:
         items = [[fix(m) for m in item] if self.rpc == "TrackPose" else fix(item) for item in self.items]
         return RequestSet(self.rpc, items)
 
+    def with_passes(self, passes: int) -> "RequestSet":
+        """A copy whose RefinePose(s) requests ask for ``passes`` render-and-refine passes (0 =
+        server default).  TrackPose has no passes: its frames are refined once each."""
+        if self.rpc == "TrackPose":
+            raise ValueError("--passes applies to RefinePose and RefinePoses, not TrackPose")
+
+        def fix(msg):
+            msg = type(msg).FromString(msg.SerializeToString())
+            msg.passes = passes
+            return msg
+
+        return RequestSet(self.rpc, [fix(item) for item in self.items])
+
 
 def _write_varint(out: BinaryIO, value: int) -> None:
     while True:
@@ -650,6 +663,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     req = p.add_argument_group("requests")
     req.add_argument("--iterations", type=int, default=None,
                      help="refinement steps per request (default: server default; a recorded file keeps its own)")
+    req.add_argument("--passes", type=int, default=None,
+                     help="render-and-refine passes per RefinePose(s) request (default: server default)")
     req.add_argument("--objects", default=ServerConfig().objects, help="objects folder the scenes are made from")
     req.add_argument("--scenes", type=int, default=8, help="distinct generated scenes, reused round-robin")
     req.add_argument("--objects-per-request", type=int, default=3, help="objects per RefinePoses request")
@@ -666,9 +681,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def requests_from(args: argparse.Namespace) -> RequestSet:
     if args.requests_file:
         requests = read_requests(args.requests_file, args.rpc)
-        return requests.with_iterations(args.iterations) if args.iterations is not None else requests
-    return generate_requests(args.objects, args.rpc, args.scenes, args.iterations or 0, args.objects_per_request,
-                             args.track_frames, args.encoding, args.seed)
+        requests = requests.with_iterations(args.iterations) if args.iterations is not None else requests
+    else:
+        requests = generate_requests(args.objects, args.rpc, args.scenes, args.iterations or 0,
+                                     args.objects_per_request, args.track_frames, args.encoding, args.seed)
+    return requests.with_passes(args.passes) if args.passes is not None else requests
 
 
 def run_loadtest(args: argparse.Namespace) -> int:

@@ -4,6 +4,9 @@
     -> encoder.onnx -> for k in 1..N: step.onnx, P_k = update(P_{k-1}), next query flow =
     pose_to_flow(P_k) in numpy -> refined pose (camera frame), trace, timings, score.
 
+That is one pass, the paper's method.  A request may ask for more passes: each re-crops and
+re-renders at the previous pass's refined pose and runs the loop again from there.
+
 Cropping only changes the intrinsics (``K_crop = A K``), so the poses the network updates are
 already in the original camera frame.  All objects of a request run as one batch.
 """
@@ -12,7 +15,7 @@ from __future__ import annotations
 
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable, Iterator, Sequence
 
 import numpy as np
@@ -41,6 +44,7 @@ class RefinementResult:
     trace: list[np.ndarray]  # pose after each iteration (when asked)
     score: float  # in [0, 1], see SCORE_SCALE_PX
     flow_consistency_px: float
+    passes: int = 1  # render-and-refine passes run for this object
 
 
 @dataclass
@@ -129,17 +133,55 @@ class RefinementPipeline:
         check: Callable[[], None] = lambda: None,
         times: StageTimes | None = None,
         field_prefixes: Sequence[str] | None = None,
+        passes: int = 1,
     ) -> tuple[list[RefinementResult], StageTimes, int]:
         """Refine every target in ``image`` (H, W, 3 uint8) with intrinsics ``K``.
 
         ``check`` is called between stages and steps and raises (deadline passed, client
-        gone) to stop the work.  Returns results in the order of ``targets``, the stage
-        times and the number of iterations run.
+        gone) to stop the work.  ``passes`` > 1 renders again at each pass's refined pose and
+        refines from there (``iterations`` steps per pass; the trace runs on across passes).
+        Why it helps: a single render can only be compared at the initial pose's scale, and
+        depth (the object's scale in the crop) is where single-pass refinements fail.
+        Returns results in the order of ``targets``, the stage times and the number of
+        iterations run per pass.
         """
         times = times or StageTimes()
         prefixes = field_prefixes or ["initial_pose"] * len(targets)
         prepared = [self.prepare(image, K, t, times, p) for t, p in zip(targets, prefixes)]
-        return self.iterate(prepared, iterations, return_trace, check, times)
+        results, times, n = self.iterate(prepared, iterations, return_trace, check, times)
+        for _ in range(1, passes):
+            results, more = self.another_pass(image, K, results, iterations, return_trace, check, times)
+            if not more:
+                break
+        return results, times, n
+
+    def another_pass(
+        self,
+        image: np.ndarray,
+        K: np.ndarray,
+        results: Sequence[RefinementResult],
+        iterations: int,
+        return_trace: bool = False,
+        check: Callable[[], None] = lambda: None,
+        times: StageTimes | None = None,
+    ) -> tuple[list[RefinementResult], int]:
+        """One more render-and-refine pass from each result's pose: crop and render there, run the
+        loop, append to the trace.  An object whose refined pose no longer projects into the
+        image (or hides it) keeps its result.  Returns the results and how many took the pass."""
+        times = times or StageTimes()
+        check()
+        again: list[tuple[int, PreparedObject]] = []
+        for i, r in enumerate(results):
+            try:
+                again.append((i, self.prepare(image, K, RefineTarget(r.object_id, r.pose), times)))
+            except InvalidArgument:
+                pass  # keep this result: a pass from here would have nothing to compare
+        out = list(results)
+        if again:
+            more, _, _ = self.iterate([p for _, p in again], iterations, return_trace, check, times)
+            for (i, _), r in zip(again, more):
+                out[i] = replace(r, trace=results[i].trace + r.trace, passes=results[i].passes + 1)
+        return out, len(again)
 
     def iterate(
         self,

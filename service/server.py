@@ -113,10 +113,13 @@ def _load(handle: ServerHandle) -> None:
 
 
 def create_server(cfg: ServerConfig, load_in_background: bool = True) -> ServerHandle:
+    if not 1 <= cfg.default_passes <= cfg.max_passes:
+        raise ValueError(f"--default-passes {cfg.default_passes} must be in 1..--max-passes ({cfg.max_passes})")
     telemetry = Telemetry()
     admission = AdmissionController(cfg.workers, cfg.queue_size)
     limits = Limits(cfg.default_iterations, cfg.max_iterations, cfg.max_image_pixels, cfg.max_objects_per_request,
-                    track_iterations=cfg.track_iterations)
+                    track_iterations=cfg.track_iterations, default_passes=cfg.default_passes,
+                    max_passes=cfg.max_passes)
     servicer = PoseRefinerServicer(limits, admission, telemetry)
     capacity = cfg.workers + cfg.queue_size
     max_bytes = cfg.max_message_mb * 2**20

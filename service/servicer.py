@@ -30,6 +30,8 @@ class Limits:
     max_image_pixels: int
     max_objects_per_request: int
     track_iterations: int = 0  # TrackPose's default (0 = default_iterations); capped by max_iterations
+    default_passes: int = 1
+    max_passes: int = 4
 
 
 class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
@@ -74,13 +76,17 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
     def _default_iterations(self, default: int = 0) -> int:
         return min(default or self.limits.default_iterations, self.limits.max_iterations)
 
+    def _passes(self, requested: int) -> int:
+        return convert.iterations_from(requested, min(self.limits.default_passes, self.limits.max_passes),
+                                       self.limits.max_passes, field="passes")
+
     def _check_object(self, catalog: ObjectCatalog, object_id: str, field: str) -> str:
         convert.object_id_from(object_id, field)
         catalog.info(object_id)  # NotFound early, before taking a worker
         return object_id
 
     def _run(self, context, decode: Callable[[], tuple[np.ndarray, np.ndarray]], targets: list[RefineTarget],
-             iterations: int, return_trace: bool, prefixes: list[str]):
+             iterations: int, return_trace: bool, prefixes: list[str], passes: int = 1):
         pipeline, _ = self._ready()
         t0 = time.perf_counter()
         check = self._checker(context)
@@ -90,10 +96,11 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
             check()
             with times.stage("decode"):
                 image, K = decode()
-            results, times, n = pipeline.refine(image, K, targets, iterations, return_trace, check, times, prefixes)
+            results, times, n = pipeline.refine(image, K, targets, iterations, return_trace, check, times, prefixes,
+                                                passes)
         self.telemetry.observe_stages(times)
         self.telemetry.refined.inc(len(results))
-        self.telemetry.iterations.inc(n * len(results))
+        self.telemetry.iterations.inc(n * sum(r.passes for r in results))
         for r in results:
             self.telemetry.score.observe(r.score)
         return results, convert.timings_to_proto(times, 1e3 * (time.perf_counter() - t0)), n
@@ -113,14 +120,15 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
             raise InvalidArgument("initial_pose", "is required")
         target = convert.target_from(request.object_id, request.initial_pose, "object_id", "initial_pose")
         iterations = self._iterations(request.iterations)
+        passes = self._passes(request.passes)
         results, timings, n = self._run(context, self._decoder(request.image, request.camera), [target], iterations,
-                                        request.return_trace, ["initial_pose"])
+                                        request.return_trace, ["initial_pose"], passes)
         r = results[0]
         from service.logs import request_id  # noqa: PLC0415
 
         return pb.RefinePoseResponse(pose=convert.pose_to_proto(r.pose), trace=[convert.pose_to_proto(p) for p in r.trace],
                                      timings=timings, score=r.score, iterations_run=n, request_id=request_id.get(),
-                                     model=self.model_name)
+                                     model=self.model_name, passes_run=r.passes)
 
     def RefinePoses(self, request: pb.RefinePosesRequest, context) -> pb.RefinePosesResponse:
         _, catalog = self._ready()
@@ -136,8 +144,9 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
             targets.append(convert.target_from(obj.object_id, obj.initial_pose, f"objects[{i}].object_id", f"objects[{i}].initial_pose"))
             prefixes.append(f"objects[{i}].initial_pose")
         iterations = self._iterations(request.iterations)
+        passes = self._passes(request.passes)
         results, timings, n = self._run(context, self._decoder(request.image, request.camera), targets, iterations,
-                                        request.return_trace, prefixes)
+                                        request.return_trace, prefixes, passes)
         from service.logs import request_id  # noqa: PLC0415
 
         return pb.RefinePosesResponse(results=[convert.result_to_object(r) for r in results], timings=timings,
@@ -161,7 +170,9 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
                              default_iterations=self.limits.default_iterations, max_iterations=self.limits.max_iterations,
                              max_image_pixels=self.limits.max_image_pixels,
                              max_objects_per_request=self.limits.max_objects_per_request, version=__version__,
-                             default_track_iterations=self._default_iterations(self.limits.track_iterations))
+                             default_track_iterations=self._default_iterations(self.limits.track_iterations),
+                             default_passes=min(self.limits.default_passes, self.limits.max_passes),
+                             max_passes=self.limits.max_passes)
 
     def TrackPose(self, request_iterator: Iterator[pb.TrackPoseRequest], context) -> Iterator[pb.TrackPoseResponse]:
         """State per stream: object, camera message, iterations and the last pose."""

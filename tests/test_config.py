@@ -82,6 +82,15 @@ def test_malformed_flags_are_usage_errors():
         parse("--workers", "two")
 
 
+@pytest.mark.parametrize("default_passes, max_passes", [(0, 4), (5, 4), (1, 0)])
+def test_passes_outside_one_to_the_maximum_are_refused_at_startup(default_passes, max_passes):
+    from service.server import create_server  # noqa: PLC0415
+
+    cfg = ServerConfig(port=0, metrics_port=-1, default_passes=default_passes, max_passes=max_passes)
+    with pytest.raises(ValueError, match="--default-passes"):
+        create_server(cfg)
+
+
 def test_gmflow_serve_applies_the_same_precedence(shipped_model_dir):
     """The real server: an environment value is used, and a flag beats the environment."""
     env = {"GMFLOW_MAX_ITERATIONS": "7", "GMFLOW_MAX_OBJECTS_PER_REQUEST": "5"}

@@ -102,6 +102,15 @@ def test_track_request_file_groups_streams(tmp_path):
     assert [item[0].start.object_id for item in back.items] == ["1", "2"]
 
 
+def test_with_passes_sets_the_field_on_copies_and_refuses_track_streams():
+    requests = RequestSet("RefinePose", [_request(str(i), 10) for i in range(3)])
+    three = requests.with_passes(3)
+    assert [m.passes for m in three.items] == [3, 3, 3]
+    assert [m.passes for m in requests.items] == [0, 0, 0]  # the original is untouched
+    with pytest.raises(ValueError, match="TrackPose"):
+        RequestSet("TrackPose", [[pb.TrackPoseRequest(start=pb.TrackStart(object_id="1"))]]).with_passes(2)
+
+
 def test_corrupt_request_files_are_refused(tmp_path):
     path = tmp_path / "requests.bin"
     write_requests(path, RequestSet("RefinePose", [_request("1", 500)]))

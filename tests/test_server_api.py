@@ -113,6 +113,8 @@ def test_server_info_reports_model_and_limits(stub, manifest):
     assert info.max_image_pixels > 640 * 480
     assert info.max_objects_per_request >= 3
     assert info.version == __version__
+    assert info.default_passes == 1  # the paper's one render per request
+    assert info.max_passes >= 2
 
 
 def test_return_trace_gives_the_pose_after_every_iteration(stub, scenes):
@@ -153,6 +155,32 @@ def test_zero_iterations_uses_the_server_default(stub, scenes):
     np.testing.assert_array_equal(pose_array(implicit.pose), pose_array(explicit.pose))
     two = stub.RefinePose(refine_request(scenes[2], iterations=2), timeout=TIMEOUT_S)
     assert two.iterations_run == 2
+
+
+def test_more_passes_render_again_and_continue_the_trace(stub, scenes, demo_catalog):
+    """passes = 3: three render-and-refine passes of N steps each, the trace running on across
+    them; pass 1 of it is the single-pass answer.  On these scenes the extra passes must help
+    on the whole (synth-v1: README); the per-scene ADD is printed for the record."""
+    one_pass, three_pass = [], []
+    for i, scene in enumerate(scenes[:8]):
+        single = stub.RefinePose(refine_request(scene, iterations=4), timeout=TIMEOUT_S)
+        resp = stub.RefinePose(refine_request(scene, iterations=4, passes=3, return_trace=True), timeout=TIMEOUT_S)
+        assert single.passes_run == 1 and resp.passes_run == 3 and resp.iterations_run == 4
+        assert len(resp.trace) == 12
+        np.testing.assert_allclose(pose_array(resp.trace[3]), pose_array(single.pose), atol=1e-6)
+        np.testing.assert_array_equal(pose_array(resp.trace[-1]), pose_array(resp.pose))
+        assert resp.timings.render_ms > single.timings.render_ms  # rendered again
+        object_id, gt = scene.object_ids[0], scene.poses_gt[0]
+        one_pass.append(pose_error(demo_catalog, object_id, pose_array(single.pose), gt))
+        three_pass.append(pose_error(demo_catalog, object_id, pose_array(resp.pose), gt))
+    print(f"\nADD(-S) mm, 1 pass {np.round(1e3 * np.array(one_pass), 1)}, 3 passes {np.round(1e3 * np.array(three_pass), 1)}")
+    assert np.median(three_pass) < np.median(one_pass)
+
+    many = stub.RefinePoses(pb.RefinePosesRequest(image=image_message(scenes[0].image), camera=camera_message(scenes[0].K),
+                                                  objects=[pb.ObjectPose(object_id=scenes[0].object_ids[0],
+                                                                         initial_pose=pose_message(scenes[0].poses_init[0]))],
+                                                  passes=2), timeout=TIMEOUT_S)
+    assert [r.passes_run for r in many.results] == [2]
 
 
 def test_raw_png_and_jpeg_inputs(stub, scenes, demo_catalog):

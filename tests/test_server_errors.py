@@ -23,6 +23,7 @@ from service.telemetry import Telemetry
 from tests.support import ServerProcess, encode_image, make_scenes, refine_request, scrape_metrics
 
 MAX_ITERATIONS = 8
+MAX_PASSES = 4  # the server default
 MAX_OBJECTS = 3
 MAX_PIXELS = 640 * 480
 MAX_MESSAGE_MB = 1  # a raw 640x480 image (0.92 MB) still fits
@@ -188,6 +189,7 @@ REFINE_POSE_CASES = [
     Case("iterations above the maximum", _set("iterations", MAX_ITERATIONS + 1), INVALID, "iterations",
          f"maximum of {MAX_ITERATIONS}"),
     Case("iterations near 2^32", _set("iterations", 2**32 - 1), INVALID, "iterations"),
+    Case("passes above the maximum", _set("passes", MAX_PASSES + 1), INVALID, "passes", f"maximum of {MAX_PASSES}"),
 ]
 
 

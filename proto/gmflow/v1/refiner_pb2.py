@@ -24,7 +24,7 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x17gmflow/v1/refiner.proto\x12\tgmflow.v1\"7\n\x08RawImage\x12\r\n\x05width\x18\x01 \x01(\r\x12\x0e\n\x06height\x18\x02 \x01(\r\x12\x0c\n\x04rgb8\x18\x03 \x01(\x0c\"F\n\x05Image\x12\x11\n\x07\x65ncoded\x18\x01 \x01(\x0cH\x00\x12\"\n\x03raw\x18\x02 \x01(\x0b\x32\x13.gmflow.v1.RawImageH\x00\x42\x06\n\x04\x64\x61ta\"B\n\x10\x43\x61meraIntrinsics\x12\n\n\x02\x66x\x18\x01 \x01(\x01\x12\n\n\x02\x66y\x18\x02 \x01(\x01\x12\n\n\x02\x63x\x18\x03 \x01(\x01\x12\n\n\x02\x63y\x18\x04 \x01(\x01\"-\n\x04Pose\x12\x10\n\x08rotation\x18\x01 \x03(\x01\x12\x13\n\x0btranslation\x18\x02 \x03(\x01\"\xb3\x01\n\x0cStageTimings\x12\x10\n\x08queue_ms\x18\x01 \x01(\x01\x12\x11\n\tdecode_ms\x18\x02 \x01(\x01\x12\x0f\n\x07\x63rop_ms\x18\x03 \x01(\x01\x12\x11\n\trender_ms\x18\x04 \x01(\x01\x12\x11\n\tencode_ms\x18\x05 \x01(\x01\x12\x0f\n\x07step_ms\x18\x06 \x01(\x01\x12\x12\n\nproject_ms\x18\x07 \x01(\x01\x12\x10\n\x08score_ms\x18\x08 \x01(\x01\x12\x10\n\x08total_ms\x18\t \x01(\x01\"\xd9\x01\n\x11RefinePoseRequest\x12\x11\n\tobject_id\x18\x01 \x01(\t\x12\x1f\n\x05image\x18\x02 \x01(\x0b\x32\x10.gmflow.v1.Image\x12+\n\x06\x63\x61mera\x18\x03 \x01(\x0b\x32\x1b.gmflow.v1.CameraIntrinsics\x12%\n\x0cinitial_pose\x18\x04 \x01(\x0b\x32\x0f.gmflow.v1.Pose\x12\x12\n\niterations\x18\x05 \x01(\r\x12\x14\n\x0creturn_trace\x18\x06 \x01(\x08\x12\x12\n\nrequest_id\x18\x07 \x01(\t\"\xc7\x01\n\x12RefinePoseResponse\x12\x1d\n\x04pose\x18\x01 \x01(\x0b\x32\x0f.gmflow.v1.Pose\x12\x1e\n\x05trace\x18\x02 \x03(\x0b\x32\x0f.gmflow.v1.Pose\x12(\n\x07timings\x18\x03 \x01(\x0b\x32\x17.gmflow.v1.StageTimings\x12\r\n\x05score\x18\x04 \x01(\x02\x12\x16\n\x0eiterations_run\x18\x05 \x01(\r\x12\x12\n\nrequest_id\x18\x06 \x01(\t\x12\r\n\x05model\x18\x07 \x01(\t\"F\n\nObjectPose\x12\x11\n\tobject_id\x18\x01 \x01(\t\x12%\n\x0cinitial_pose\x18\x02 \x01(\x0b\x32\x0f.gmflow.v1.Pose\"\xc8\x01\n\x12RefinePosesRequest\x12\x1f\n\x05image\x18\x01 \x01(\x0b\x32\x10.gmflow.v1.Image\x12+\n\x06\x63\x61mera\x18\x02 \x01(\x0b\x32\x1b.gmflow.v1.CameraIntrinsics\x12&\n\x07objects\x18\x03 \x03(\x0b\x32\x15.gmflow.v1.ObjectPose\x12\x12\n\niterations\x18\x04 \x01(\r\x12\x14\n\x0creturn_trace\x18\x05 \x01(\x08\x12\x12\n\nrequest_id\x18\x06 \x01(\t\"p\n\rRefinedObject\x12\x11\n\tobject_id\x18\x01 \x01(\t\x12\x1d\n\x04pose\x18\x02 \x01(\x0b\x32\x0f.gmflow.v1.Pose\x12\x1e\n\x05trace\x18\x03 \x03(\x0b\x32\x0f.gmflow.v1.Pose\x12\r\n\x05score\x18\x04 \x01(\x02\"\xa5\x01\n\x13RefinePosesResponse\x12)\n\x07results\x18\x01 \x03(\x0b\x32\x18.gmflow.v1.RefinedObject\x12(\n\x07timings\x18\x02 \x01(\x0b\x32\x17.gmflow.v1.StageTimings\x12\x16\n\x0eiterations_run\x18\x03 \x01(\r\x12\x12\n\nrequest_id\x18\x04 \x01(\t\x12\r\n\x05model\x18\x05 \x01(\t\"\x14\n\x12ListObjectsRequest\"\xbf\x01\n\x11ObjectDescription\x12\x11\n\tobject_id\x18\x01 \x01(\t\x12\x0c\n\x04name\x18\x02 \x01(\t\x12\x10\n\x08\x64iameter\x18\x03 \x01(\x01\x12\x11\n\tsymmetric\x18\x04 \x01(\x08\x12\x1b\n\x13\x64iscrete_symmetries\x18\x05 \x01(\r\x12\x1d\n\x15\x63ontinuous_symmetries\x18\x06 \x01(\r\x12\x14\n\x0cvertex_count\x18\x07 \x01(\r\x12\x12\n\nface_count\x18\x08 \x01(\r\"D\n\x13ListObjectsResponse\x12-\n\x07objects\x18\x01 \x03(\x0b\x32\x1c.gmflow.v1.ObjectDescription\"\x87\x01\n\nTrackStart\x12\x11\n\tobject_id\x18\x01 \x01(\t\x12+\n\x06\x63\x61mera\x18\x02 \x01(\x0b\x32\x1b.gmflow.v1.CameraIntrinsics\x12%\n\x0cinitial_pose\x18\x03 \x01(\x0b\x32\x0f.gmflow.v1.Pose\x12\x12\n\niterations\x18\x04 \x01(\r\"d\n\nTrackFrame\x12\x1f\n\x05image\x18\x01 \x01(\x0b\x32\x10.gmflow.v1.Image\x12\x10\n\x08\x66rame_id\x18\x02 \x01(\x04\x12#\n\nreset_pose\x18\x03 \x01(\x0b\x32\x0f.gmflow.v1.Pose\"m\n\x10TrackPoseRequest\x12&\n\x05start\x18\x01 \x01(\x0b\x32\x15.gmflow.v1.TrackStartH\x00\x12&\n\x05\x66rame\x18\x02 \x01(\x0b\x32\x15.gmflow.v1.TrackFrameH\x00\x42\t\n\x07message\"\x95\x01\n\x11TrackPoseResponse\x12\x10\n\x08\x66rame_id\x18\x01 \x01(\x04\x12\x1d\n\x04pose\x18\x02 \x01(\x0b\x32\x0f.gmflow.v1.Pose\x12\r\n\x05score\x18\x03 \x01(\x02\x12(\n\x07timings\x18\x04 \x01(\x0b\x32\x17.gmflow.v1.StageTimings\x12\x16\n\x0eiterations_run\x18\x05 \x01(\r\"\x16\n\x14GetServerInfoRequest\"\xe7\x01\n\nServerInfo\x12\r\n\x05model\x18\x01 \x01(\t\x12\x14\n\x0cmodel_sha256\x18\x02 \x01(\t\x12\x12\n\ninput_size\x18\x03 \x01(\r\x12\x1a\n\x12\x64\x65\x66\x61ult_iterations\x18\x04 \x01(\r\x12\x16\n\x0emax_iterations\x18\x05 \x01(\r\x12\x18\n\x10max_image_pixels\x18\x06 \x01(\x04\x12\x1f\n\x17max_objects_per_request\x18\x07 \x01(\r\x12\x0f\n\x07version\x18\x08 \x01(\t\x12 \n\x18\x64\x65\x66\x61ult_track_iterations\x18\t \x01(\r2\x89\x03\n\x0bPoseRefiner\x12I\n\nRefinePose\x12\x1c.gmflow.v1.RefinePoseRequest\x1a\x1d.gmflow.v1.RefinePoseResponse\x12L\n\x0bRefinePoses\x12\x1d.gmflow.v1.RefinePosesRequest\x1a\x1e.gmflow.v1.RefinePosesResponse\x12L\n\x0bListObjects\x12\x1d.gmflow.v1.ListObjectsRequest\x1a\x1e.gmflow.v1.ListObjectsResponse\x12J\n\tTrackPose\x12\x1b.gmflow.v1.TrackPoseRequest\x1a\x1c.gmflow.v1.TrackPoseResponse(\x01\x30\x01\x12G\n\rGetServerInfo\x12\x1f.gmflow.v1.GetServerInfoRequest\x1a\x15.gmflow.v1.ServerInfob\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x17gmflow/v1/refiner.proto\x12\tgmflow.v1\"7\n\x08RawImage\x12\r\n\x05width\x18\x01 \x01(\r\x12\x0e\n\x06height\x18\x02 \x01(\r\x12\x0c\n\x04rgb8\x18\x03 \x01(\x0c\"F\n\x05Image\x12\x11\n\x07\x65ncoded\x18\x01 \x01(\x0cH\x00\x12\"\n\x03raw\x18\x02 \x01(\x0b\x32\x13.gmflow.v1.RawImageH\x00\x42\x06\n\x04\x64\x61ta\"B\n\x10\x43\x61meraIntrinsics\x12\n\n\x02\x66x\x18\x01 \x01(\x01\x12\n\n\x02\x66y\x18\x02 \x01(\x01\x12\n\n\x02\x63x\x18\x03 \x01(\x01\x12\n\n\x02\x63y\x18\x04 \x01(\x01\"-\n\x04Pose\x12\x10\n\x08rotation\x18\x01 \x03(\x01\x12\x13\n\x0btranslation\x18\x02 \x03(\x01\"\xb3\x01\n\x0cStageTimings\x12\x10\n\x08queue_ms\x18\x01 \x01(\x01\x12\x11\n\tdecode_ms\x18\x02 \x01(\x01\x12\x0f\n\x07\x63rop_ms\x18\x03 \x01(\x01\x12\x11\n\trender_ms\x18\x04 \x01(\x01\x12\x11\n\tencode_ms\x18\x05 \x01(\x01\x12\x0f\n\x07step_ms\x18\x06 \x01(\x01\x12\x12\n\nproject_ms\x18\x07 \x01(\x01\x12\x10\n\x08score_ms\x18\x08 \x01(\x01\x12\x10\n\x08total_ms\x18\t \x01(\x01\"\xe9\x01\n\x11RefinePoseRequest\x12\x11\n\tobject_id\x18\x01 \x01(\t\x12\x1f\n\x05image\x18\x02 \x01(\x0b\x32\x10.gmflow.v1.Image\x12+\n\x06\x63\x61mera\x18\x03 \x01(\x0b\x32\x1b.gmflow.v1.CameraIntrinsics\x12%\n\x0cinitial_pose\x18\x04 \x01(\x0b\x32\x0f.gmflow.v1.Pose\x12\x12\n\niterations\x18\x05 \x01(\r\x12\x14\n\x0creturn_trace\x18\x06 \x01(\x08\x12\x12\n\nrequest_id\x18\x07 \x01(\t\x12\x0e\n\x06passes\x18\x08 \x01(\r\"\xdb\x01\n\x12RefinePoseResponse\x12\x1d\n\x04pose\x18\x01 \x01(\x0b\x32\x0f.gmflow.v1.Pose\x12\x1e\n\x05trace\x18\x02 \x03(\x0b\x32\x0f.gmflow.v1.Pose\x12(\n\x07timings\x18\x03 \x01(\x0b\x32\x17.gmflow.v1.StageTimings\x12\r\n\x05score\x18\x04 \x01(\x02\x12\x16\n\x0eiterations_run\x18\x05 \x01(\r\x12\x12\n\nrequest_id\x18\x06 \x01(\t\x12\r\n\x05model\x18\x07 \x01(\t\x12\x12\n\npasses_run\x18\x08 \x01(\r\"F\n\nObjectPose\x12\x11\n\tobject_id\x18\x01 \x01(\t\x12%\n\x0cinitial_pose\x18\x02 \x01(\x0b\x32\x0f.gmflow.v1.Pose\"\xd8\x01\n\x12RefinePosesRequest\x12\x1f\n\x05image\x18\x01 \x01(\x0b\x32\x10.gmflow.v1.Image\x12+\n\x06\x63\x61mera\x18\x02 \x01(\x0b\x32\x1b.gmflow.v1.CameraIntrinsics\x12&\n\x07objects\x18\x03 \x03(\x0b\x32\x15.gmflow.v1.ObjectPose\x12\x12\n\niterations\x18\x04 \x01(\r\x12\x14\n\x0creturn_trace\x18\x05 \x01(\x08\x12\x12\n\nrequest_id\x18\x06 \x01(\t\x12\x0e\n\x06passes\x18\x07 \x01(\r\"\x84\x01\n\rRefinedObject\x12\x11\n\tobject_id\x18\x01 \x01(\t\x12\x1d\n\x04pose\x18\x02 \x01(\x0b\x32\x0f.gmflow.v1.Pose\x12\x1e\n\x05trace\x18\x03 \x03(\x0b\x32\x0f.gmflow.v1.Pose\x12\r\n\x05score\x18\x04 \x01(\x02\x12\x12\n\npasses_run\x18\x05 \x01(\r\"\xa5\x01\n\x13RefinePosesResponse\x12)\n\x07results\x18\x01 \x03(\x0b\x32\x18.gmflow.v1.RefinedObject\x12(\n\x07timings\x18\x02 \x01(\x0b\x32\x17.gmflow.v1.StageTimings\x12\x16\n\x0eiterations_run\x18\x03 \x01(\r\x12\x12\n\nrequest_id\x18\x04 \x01(\t\x12\r\n\x05model\x18\x05 \x01(\t\"\x14\n\x12ListObjectsRequest\"\xbf\x01\n\x11ObjectDescription\x12\x11\n\tobject_id\x18\x01 \x01(\t\x12\x0c\n\x04name\x18\x02 \x01(\t\x12\x10\n\x08\x64iameter\x18\x03 \x01(\x01\x12\x11\n\tsymmetric\x18\x04 \x01(\x08\x12\x1b\n\x13\x64iscrete_symmetries\x18\x05 \x01(\r\x12\x1d\n\x15\x63ontinuous_symmetries\x18\x06 \x01(\r\x12\x14\n\x0cvertex_count\x18\x07 \x01(\r\x12\x12\n\nface_count\x18\x08 \x01(\r\"D\n\x13ListObjectsResponse\x12-\n\x07objects\x18\x01 \x03(\x0b\x32\x1c.gmflow.v1.ObjectDescription\"\x87\x01\n\nTrackStart\x12\x11\n\tobject_id\x18\x01 \x01(\t\x12+\n\x06\x63\x61mera\x18\x02 \x01(\x0b\x32\x1b.gmflow.v1.CameraIntrinsics\x12%\n\x0cinitial_pose\x18\x03 \x01(\x0b\x32\x0f.gmflow.v1.Pose\x12\x12\n\niterations\x18\x04 \x01(\r\"d\n\nTrackFrame\x12\x1f\n\x05image\x18\x01 \x01(\x0b\x32\x10.gmflow.v1.Image\x12\x10\n\x08\x66rame_id\x18\x02 \x01(\x04\x12#\n\nreset_pose\x18\x03 \x01(\x0b\x32\x0f.gmflow.v1.Pose\"m\n\x10TrackPoseRequest\x12&\n\x05start\x18\x01 \x01(\x0b\x32\x15.gmflow.v1.TrackStartH\x00\x12&\n\x05\x66rame\x18\x02 \x01(\x0b\x32\x15.gmflow.v1.TrackFrameH\x00\x42\t\n\x07message\"\x95\x01\n\x11TrackPoseResponse\x12\x10\n\x08\x66rame_id\x18\x01 \x01(\x04\x12\x1d\n\x04pose\x18\x02 \x01(\x0b\x32\x0f.gmflow.v1.Pose\x12\r\n\x05score\x18\x03 \x01(\x02\x12(\n\x07timings\x18\x04 \x01(\x0b\x32\x17.gmflow.v1.StageTimings\x12\x16\n\x0eiterations_run\x18\x05 \x01(\r\"\x16\n\x14GetServerInfoRequest\"\x93\x02\n\nServerInfo\x12\r\n\x05model\x18\x01 \x01(\t\x12\x14\n\x0cmodel_sha256\x18\x02 \x01(\t\x12\x12\n\ninput_size\x18\x03 \x01(\r\x12\x1a\n\x12\x64\x65\x66\x61ult_iterations\x18\x04 \x01(\r\x12\x16\n\x0emax_iterations\x18\x05 \x01(\r\x12\x18\n\x10max_image_pixels\x18\x06 \x01(\x04\x12\x1f\n\x17max_objects_per_request\x18\x07 \x01(\r\x12\x0f\n\x07version\x18\x08 \x01(\t\x12 \n\x18\x64\x65\x66\x61ult_track_iterations\x18\t \x01(\r\x12\x16\n\x0e\x64\x65\x66\x61ult_passes\x18\n \x01(\r\x12\x12\n\nmax_passes\x18\x0b \x01(\r2\x89\x03\n\x0bPoseRefiner\x12I\n\nRefinePose\x12\x1c.gmflow.v1.RefinePoseRequest\x1a\x1d.gmflow.v1.RefinePoseResponse\x12L\n\x0bRefinePoses\x12\x1d.gmflow.v1.RefinePosesRequest\x1a\x1e.gmflow.v1.RefinePosesResponse\x12L\n\x0bListObjects\x12\x1d.gmflow.v1.ListObjectsRequest\x1a\x1e.gmflow.v1.ListObjectsResponse\x12J\n\tTrackPose\x12\x1b.gmflow.v1.TrackPoseRequest\x1a\x1c.gmflow.v1.TrackPoseResponse(\x01\x30\x01\x12G\n\rGetServerInfo\x12\x1f.gmflow.v1.GetServerInfoRequest\x1a\x15.gmflow.v1.ServerInfob\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -42,35 +42,35 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_STAGETIMINGS']._serialized_start=283
   _globals['_STAGETIMINGS']._serialized_end=462
   _globals['_REFINEPOSEREQUEST']._serialized_start=465
-  _globals['_REFINEPOSEREQUEST']._serialized_end=682
-  _globals['_REFINEPOSERESPONSE']._serialized_start=685
-  _globals['_REFINEPOSERESPONSE']._serialized_end=884
-  _globals['_OBJECTPOSE']._serialized_start=886
-  _globals['_OBJECTPOSE']._serialized_end=956
-  _globals['_REFINEPOSESREQUEST']._serialized_start=959
-  _globals['_REFINEPOSESREQUEST']._serialized_end=1159
-  _globals['_REFINEDOBJECT']._serialized_start=1161
-  _globals['_REFINEDOBJECT']._serialized_end=1273
-  _globals['_REFINEPOSESRESPONSE']._serialized_start=1276
-  _globals['_REFINEPOSESRESPONSE']._serialized_end=1441
-  _globals['_LISTOBJECTSREQUEST']._serialized_start=1443
-  _globals['_LISTOBJECTSREQUEST']._serialized_end=1463
-  _globals['_OBJECTDESCRIPTION']._serialized_start=1466
-  _globals['_OBJECTDESCRIPTION']._serialized_end=1657
-  _globals['_LISTOBJECTSRESPONSE']._serialized_start=1659
-  _globals['_LISTOBJECTSRESPONSE']._serialized_end=1727
-  _globals['_TRACKSTART']._serialized_start=1730
-  _globals['_TRACKSTART']._serialized_end=1865
-  _globals['_TRACKFRAME']._serialized_start=1867
-  _globals['_TRACKFRAME']._serialized_end=1967
-  _globals['_TRACKPOSEREQUEST']._serialized_start=1969
-  _globals['_TRACKPOSEREQUEST']._serialized_end=2078
-  _globals['_TRACKPOSERESPONSE']._serialized_start=2081
-  _globals['_TRACKPOSERESPONSE']._serialized_end=2230
-  _globals['_GETSERVERINFOREQUEST']._serialized_start=2232
-  _globals['_GETSERVERINFOREQUEST']._serialized_end=2254
-  _globals['_SERVERINFO']._serialized_start=2257
-  _globals['_SERVERINFO']._serialized_end=2488
-  _globals['_POSEREFINER']._serialized_start=2491
-  _globals['_POSEREFINER']._serialized_end=2884
+  _globals['_REFINEPOSEREQUEST']._serialized_end=698
+  _globals['_REFINEPOSERESPONSE']._serialized_start=701
+  _globals['_REFINEPOSERESPONSE']._serialized_end=920
+  _globals['_OBJECTPOSE']._serialized_start=922
+  _globals['_OBJECTPOSE']._serialized_end=992
+  _globals['_REFINEPOSESREQUEST']._serialized_start=995
+  _globals['_REFINEPOSESREQUEST']._serialized_end=1211
+  _globals['_REFINEDOBJECT']._serialized_start=1214
+  _globals['_REFINEDOBJECT']._serialized_end=1346
+  _globals['_REFINEPOSESRESPONSE']._serialized_start=1349
+  _globals['_REFINEPOSESRESPONSE']._serialized_end=1514
+  _globals['_LISTOBJECTSREQUEST']._serialized_start=1516
+  _globals['_LISTOBJECTSREQUEST']._serialized_end=1536
+  _globals['_OBJECTDESCRIPTION']._serialized_start=1539
+  _globals['_OBJECTDESCRIPTION']._serialized_end=1730
+  _globals['_LISTOBJECTSRESPONSE']._serialized_start=1732
+  _globals['_LISTOBJECTSRESPONSE']._serialized_end=1800
+  _globals['_TRACKSTART']._serialized_start=1803
+  _globals['_TRACKSTART']._serialized_end=1938
+  _globals['_TRACKFRAME']._serialized_start=1940
+  _globals['_TRACKFRAME']._serialized_end=2040
+  _globals['_TRACKPOSEREQUEST']._serialized_start=2042
+  _globals['_TRACKPOSEREQUEST']._serialized_end=2151
+  _globals['_TRACKPOSERESPONSE']._serialized_start=2154
+  _globals['_TRACKPOSERESPONSE']._serialized_end=2303
+  _globals['_GETSERVERINFOREQUEST']._serialized_start=2305
+  _globals['_GETSERVERINFOREQUEST']._serialized_end=2327
+  _globals['_SERVERINFO']._serialized_start=2330
+  _globals['_SERVERINFO']._serialized_end=2605
+  _globals['_POSEREFINER']._serialized_start=2608
+  _globals['_POSEREFINER']._serialized_end=3001
 # @@protoc_insertion_point(module_scope)

@@ -67,7 +67,7 @@ class StageTimings(_message.Message):
     def __init__(self, queue_ms: _Optional[float] = ..., decode_ms: _Optional[float] = ..., crop_ms: _Optional[float] = ..., render_ms: _Optional[float] = ..., encode_ms: _Optional[float] = ..., step_ms: _Optional[float] = ..., project_ms: _Optional[float] = ..., score_ms: _Optional[float] = ..., total_ms: _Optional[float] = ...) -> None: ...
 
 class RefinePoseRequest(_message.Message):
-    __slots__ = ("object_id", "image", "camera", "initial_pose", "iterations", "return_trace", "request_id")
+    __slots__ = ("object_id", "image", "camera", "initial_pose", "iterations", "return_trace", "request_id", "passes")
     OBJECT_ID_FIELD_NUMBER: _ClassVar[int]
     IMAGE_FIELD_NUMBER: _ClassVar[int]
     CAMERA_FIELD_NUMBER: _ClassVar[int]
@@ -75,6 +75,7 @@ class RefinePoseRequest(_message.Message):
     ITERATIONS_FIELD_NUMBER: _ClassVar[int]
     RETURN_TRACE_FIELD_NUMBER: _ClassVar[int]
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
+    PASSES_FIELD_NUMBER: _ClassVar[int]
     object_id: str
     image: Image
     camera: CameraIntrinsics
@@ -82,10 +83,11 @@ class RefinePoseRequest(_message.Message):
     iterations: int
     return_trace: bool
     request_id: str
-    def __init__(self, object_id: _Optional[str] = ..., image: _Optional[_Union[Image, _Mapping]] = ..., camera: _Optional[_Union[CameraIntrinsics, _Mapping]] = ..., initial_pose: _Optional[_Union[Pose, _Mapping]] = ..., iterations: _Optional[int] = ..., return_trace: _Optional[bool] = ..., request_id: _Optional[str] = ...) -> None: ...
+    passes: int
+    def __init__(self, object_id: _Optional[str] = ..., image: _Optional[_Union[Image, _Mapping]] = ..., camera: _Optional[_Union[CameraIntrinsics, _Mapping]] = ..., initial_pose: _Optional[_Union[Pose, _Mapping]] = ..., iterations: _Optional[int] = ..., return_trace: _Optional[bool] = ..., request_id: _Optional[str] = ..., passes: _Optional[int] = ...) -> None: ...
 
 class RefinePoseResponse(_message.Message):
-    __slots__ = ("pose", "trace", "timings", "score", "iterations_run", "request_id", "model")
+    __slots__ = ("pose", "trace", "timings", "score", "iterations_run", "request_id", "model", "passes_run")
     POSE_FIELD_NUMBER: _ClassVar[int]
     TRACE_FIELD_NUMBER: _ClassVar[int]
     TIMINGS_FIELD_NUMBER: _ClassVar[int]
@@ -93,6 +95,7 @@ class RefinePoseResponse(_message.Message):
     ITERATIONS_RUN_FIELD_NUMBER: _ClassVar[int]
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     MODEL_FIELD_NUMBER: _ClassVar[int]
+    PASSES_RUN_FIELD_NUMBER: _ClassVar[int]
     pose: Pose
     trace: _containers.RepeatedCompositeFieldContainer[Pose]
     timings: StageTimings
@@ -100,7 +103,8 @@ class RefinePoseResponse(_message.Message):
     iterations_run: int
     request_id: str
     model: str
-    def __init__(self, pose: _Optional[_Union[Pose, _Mapping]] = ..., trace: _Optional[_Iterable[_Union[Pose, _Mapping]]] = ..., timings: _Optional[_Union[StageTimings, _Mapping]] = ..., score: _Optional[float] = ..., iterations_run: _Optional[int] = ..., request_id: _Optional[str] = ..., model: _Optional[str] = ...) -> None: ...
+    passes_run: int
+    def __init__(self, pose: _Optional[_Union[Pose, _Mapping]] = ..., trace: _Optional[_Iterable[_Union[Pose, _Mapping]]] = ..., timings: _Optional[_Union[StageTimings, _Mapping]] = ..., score: _Optional[float] = ..., iterations_run: _Optional[int] = ..., request_id: _Optional[str] = ..., model: _Optional[str] = ..., passes_run: _Optional[int] = ...) -> None: ...
 
 class ObjectPose(_message.Message):
     __slots__ = ("object_id", "initial_pose")
@@ -111,32 +115,36 @@ class ObjectPose(_message.Message):
     def __init__(self, object_id: _Optional[str] = ..., initial_pose: _Optional[_Union[Pose, _Mapping]] = ...) -> None: ...
 
 class RefinePosesRequest(_message.Message):
-    __slots__ = ("image", "camera", "objects", "iterations", "return_trace", "request_id")
+    __slots__ = ("image", "camera", "objects", "iterations", "return_trace", "request_id", "passes")
     IMAGE_FIELD_NUMBER: _ClassVar[int]
     CAMERA_FIELD_NUMBER: _ClassVar[int]
     OBJECTS_FIELD_NUMBER: _ClassVar[int]
     ITERATIONS_FIELD_NUMBER: _ClassVar[int]
     RETURN_TRACE_FIELD_NUMBER: _ClassVar[int]
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
+    PASSES_FIELD_NUMBER: _ClassVar[int]
     image: Image
     camera: CameraIntrinsics
     objects: _containers.RepeatedCompositeFieldContainer[ObjectPose]
     iterations: int
     return_trace: bool
     request_id: str
-    def __init__(self, image: _Optional[_Union[Image, _Mapping]] = ..., camera: _Optional[_Union[CameraIntrinsics, _Mapping]] = ..., objects: _Optional[_Iterable[_Union[ObjectPose, _Mapping]]] = ..., iterations: _Optional[int] = ..., return_trace: _Optional[bool] = ..., request_id: _Optional[str] = ...) -> None: ...
+    passes: int
+    def __init__(self, image: _Optional[_Union[Image, _Mapping]] = ..., camera: _Optional[_Union[CameraIntrinsics, _Mapping]] = ..., objects: _Optional[_Iterable[_Union[ObjectPose, _Mapping]]] = ..., iterations: _Optional[int] = ..., return_trace: _Optional[bool] = ..., request_id: _Optional[str] = ..., passes: _Optional[int] = ...) -> None: ...
 
 class RefinedObject(_message.Message):
-    __slots__ = ("object_id", "pose", "trace", "score")
+    __slots__ = ("object_id", "pose", "trace", "score", "passes_run")
     OBJECT_ID_FIELD_NUMBER: _ClassVar[int]
     POSE_FIELD_NUMBER: _ClassVar[int]
     TRACE_FIELD_NUMBER: _ClassVar[int]
     SCORE_FIELD_NUMBER: _ClassVar[int]
+    PASSES_RUN_FIELD_NUMBER: _ClassVar[int]
     object_id: str
     pose: Pose
     trace: _containers.RepeatedCompositeFieldContainer[Pose]
     score: float
-    def __init__(self, object_id: _Optional[str] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., trace: _Optional[_Iterable[_Union[Pose, _Mapping]]] = ..., score: _Optional[float] = ...) -> None: ...
+    passes_run: int
+    def __init__(self, object_id: _Optional[str] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., trace: _Optional[_Iterable[_Union[Pose, _Mapping]]] = ..., score: _Optional[float] = ..., passes_run: _Optional[int] = ...) -> None: ...
 
 class RefinePosesResponse(_message.Message):
     __slots__ = ("results", "timings", "iterations_run", "request_id", "model")
@@ -231,7 +239,7 @@ class GetServerInfoRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class ServerInfo(_message.Message):
-    __slots__ = ("model", "model_sha256", "input_size", "default_iterations", "max_iterations", "max_image_pixels", "max_objects_per_request", "version", "default_track_iterations")
+    __slots__ = ("model", "model_sha256", "input_size", "default_iterations", "max_iterations", "max_image_pixels", "max_objects_per_request", "version", "default_track_iterations", "default_passes", "max_passes")
     MODEL_FIELD_NUMBER: _ClassVar[int]
     MODEL_SHA256_FIELD_NUMBER: _ClassVar[int]
     INPUT_SIZE_FIELD_NUMBER: _ClassVar[int]
@@ -241,6 +249,8 @@ class ServerInfo(_message.Message):
     MAX_OBJECTS_PER_REQUEST_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     DEFAULT_TRACK_ITERATIONS_FIELD_NUMBER: _ClassVar[int]
+    DEFAULT_PASSES_FIELD_NUMBER: _ClassVar[int]
+    MAX_PASSES_FIELD_NUMBER: _ClassVar[int]
     model: str
     model_sha256: str
     input_size: int
@@ -250,4 +260,6 @@ class ServerInfo(_message.Message):
     max_objects_per_request: int
     version: str
     default_track_iterations: int
-    def __init__(self, model: _Optional[str] = ..., model_sha256: _Optional[str] = ..., input_size: _Optional[int] = ..., default_iterations: _Optional[int] = ..., max_iterations: _Optional[int] = ..., max_image_pixels: _Optional[int] = ..., max_objects_per_request: _Optional[int] = ..., version: _Optional[str] = ..., default_track_iterations: _Optional[int] = ...) -> None: ...
+    default_passes: int
+    max_passes: int
+    def __init__(self, model: _Optional[str] = ..., model_sha256: _Optional[str] = ..., input_size: _Optional[int] = ..., default_iterations: _Optional[int] = ..., max_iterations: _Optional[int] = ..., max_image_pixels: _Optional[int] = ..., max_objects_per_request: _Optional[int] = ..., version: _Optional[str] = ..., default_track_iterations: _Optional[int] = ..., default_passes: _Optional[int] = ..., max_passes: _Optional[int] = ...) -> None: ...
