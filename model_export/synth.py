@@ -10,8 +10,10 @@ background and the service's fixed lighting.  The ground-truth flow is derived i
 from the source depth and the two poses (:mod:`model_export.torch_geometry`).
 
 Splits (``--split``): ``train`` (600 training shapes, an occluder in 60 % of scenes),
-``train-occluded`` (the same shapes, 1-3 occluders in every scene: mostly < 0.7 visible) and
-``synth-v1`` (the benchmark: 60 held-out shapes, full images and scene depth stored).
+``train-occluded`` (the same shapes, 1-3 occluders in every scene: mostly < 0.7 visible),
+``train-fine`` (the same shapes, initial poses about as far off as after one refinement pass:
+for the render-and-refine passes after the first) and ``synth-v1`` (the benchmark: 60 held-out
+shapes, full images and scene depth stored).
 
 Everything is a function of ``(split seed, sample index)``: shards are reproducible.
 Rendering needs a GL context, which does not survive ``fork``: shards are written by
@@ -70,7 +72,15 @@ def occluded_train_config() -> SynthConfig:
     return SynthConfig(occluder_prob=1.0, occluder_count=(1, 4), occluder_spread=0.25, min_visible=0.15)
 
 
+def fine_train_config() -> SynthConfig:
+    """Training shapes with the initial-pose noise of a second pass: after one pass of the
+    shipped model the median errors on synth-v1 are ~6 deg and (0.02, 0.02, 0.08) diameters
+    (~(3, 3, 13) mm), so a quarter of the training noise in rotation, less than half in depth."""
+    return SynthConfig(rot_noise_deg=4.0, rot_noise_max_deg=20.0, trans_noise_m=(0.004, 0.004, 0.02))
+
+
 SPLITS = {"train": (SynthConfig, 0, False), "train-occluded": (occluded_train_config, 1, False),
+          "train-fine": (fine_train_config, 3, False),
           "synth-v1": (synth_v1_config, 2024, True)}  # name -> (config builder, default seed, full image)
 
 

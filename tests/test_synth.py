@@ -8,7 +8,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from model_export.synth import NUM_POINTS, SHARD_KEYS, SampleGenerator, SynthConfig, occluded_train_config
+from model_export.synth import (NUM_POINTS, SHARD_KEYS, SampleGenerator, SynthConfig, fine_train_config,
+                                occluded_train_config, sample_initial_pose)
 from service import geometry as geo
 from service.rendering import SceneItem
 
@@ -130,3 +131,21 @@ def test_the_occluded_training_split_is_more_occluded(generator):
     assert np.all(visib >= cfg.min_visible) and np.all(visib <= 1.0)
     assert visib.mean() < plain.mean()
     assert (visib < 0.7).mean() > 0.5
+
+
+def test_the_fine_split_perturbs_like_a_second_pass():
+    """``train-fine``: median initial errors about those left after one pass (~6 deg, ~13 mm in
+    depth), every rotation error under its 20 deg cap, far below the plain split's."""
+    gt = geo.make_pose(np.eye(3), [0.0, 0.0, 0.8])
+
+    def errors(cfg):
+        rng = np.random.default_rng(0)
+        poses = [sample_initial_pose(gt, rng, cfg) for _ in range(2000)]
+        rot = np.array([geo.rotation_angle_deg(p[:3, :3], gt[:3, :3]) for p in poses])
+        return rot, np.array([abs(p[2, 3] - 0.8) for p in poses])
+
+    rot, dz = errors(fine_train_config())
+    assert 4.0 < np.median(rot) < 8.0 and rot.max() <= 20.0
+    assert 0.009 < np.median(dz) < 0.018
+    rot_plain, dz_plain = errors(SynthConfig())
+    assert np.median(rot_plain) > 3 * np.median(rot) and np.median(dz_plain) > 2 * np.median(dz)
