@@ -105,12 +105,18 @@ class OnnxGMFlow:
         # Crops and renders come with the benchmark: no catalog or renderer needed.
         self.pipeline = RefinementPipeline(self.model, catalog=None, renderers=None)
 
+    def object_id(self, batch: dict[str, np.ndarray], i: int) -> str:
+        return str(int(batch["shape_seed"][i]))
+
+    def prepared(self, batch: dict[str, np.ndarray]) -> list:
+        """The batch's stored crops and renders as the pipeline's per-request objects."""
+        return [prepare_rendered(RefineTarget(self.object_id(batch, i), batch["pose_init"][i].astype(np.float64)),
+                                 batch["K_crop"][i].astype(np.float64), batch["target"][i], batch["source"][i],
+                                 batch["source_depth"][i])
+                for i in range(len(batch["diameter"]))]
+
     def refine(self, batch: dict[str, np.ndarray], iterations: int) -> tuple[list[np.ndarray], np.ndarray]:
-        prepared = [prepare_rendered(RefineTarget(str(int(batch["shape_seed"][i])), batch["pose_init"][i].astype(np.float64)),
-                                     batch["K_crop"][i].astype(np.float64), batch["target"][i], batch["source"][i],
-                                     batch["source_depth"][i])
-                    for i in range(len(batch["diameter"]))]
-        results, _, _ = self.pipeline.iterate(prepared, iterations, return_trace=True)
+        results, _, _ = self.pipeline.iterate(self.prepared(batch), iterations, return_trace=True)
         poses = [np.stack([r.trace[k] for r in results]) for k in range(iterations)]
         return poses, np.array([r.score for r in results])
 
@@ -182,13 +188,11 @@ class OnnxGMFlowPasses(OnnxGMFlow):
     def attach(self, data: dict[str, np.ndarray]) -> None:
         self.images.attach(data)
 
+    def object_id(self, batch: dict[str, np.ndarray], i: int) -> str:
+        return self.catalog.register(int(batch["shape_seed"][i]), batch["points"][i])
+
     def refine(self, batch: dict[str, np.ndarray], iterations: int) -> tuple[list[np.ndarray], np.ndarray]:
-        prepared = [prepare_rendered(RefineTarget(self.catalog.register(int(batch["shape_seed"][i]), batch["points"][i]),
-                                                  batch["pose_init"][i].astype(np.float64)),
-                                     batch["K_crop"][i].astype(np.float64), batch["target"][i], batch["source"][i],
-                                     batch["source_depth"][i])
-                    for i in range(len(batch["diameter"]))]
-        results, _, _ = self.pipeline.iterate(prepared, self.steps)
+        results, _, _ = self.pipeline.iterate(self.prepared(batch), self.steps)
         per_pass = [np.stack([r.pose for r in results])]
         for _ in range(1, iterations):
             for j, index in enumerate(batch["index"]):

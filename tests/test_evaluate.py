@@ -136,3 +136,25 @@ def test_the_error_budget_of_the_initial_poses_matches_a_direct_computation(tiny
     errors = np.load(tmp_path / "errors.npz")
     np.testing.assert_allclose(errors["translation_err"][:, 0], p0[:, :3, 3] - gt[:, :3, 3], atol=1e-9)
     assert "true depth" in (tmp_path / "report.md").read_text()
+
+
+def test_evaluate_with_passes_reports_one_column_per_pass(tiny_set, tmp_path):
+    """--passes 2: the columns are the passes; pass 1 is exactly the single-pass N = 2 result,
+    pass 2 renders again at it (the service's another_pass) and moves the poses further."""
+    single = ev.evaluate(ev.EvalConfig(data=str(tiny_set), model=str(model_dir()), iterations=(2,),
+                                       default_iterations=2, out=str(tmp_path / "one")), progress=False)
+    report = ev.evaluate(ev.EvalConfig(data=str(tiny_set), model=str(model_dir()), iterations=(2,),
+                                       default_iterations=2, passes=2, out=str(tmp_path / "two")), progress=False)
+    assert list(report["add_recall_pct"]["ADD-0.1d all"]) == ["init", "pass=1", "pass=2", "count"]
+    assert set(report["bop"]) == {"init", "pass=2"}
+    one, two = np.load(tmp_path / "one" / "errors.npz"), np.load(tmp_path / "two" / "errors.npz")
+    assert two["add"].shape == (SAMPLES, 3)
+    np.testing.assert_allclose(two["add"][:, 1], one["add"][:, 2], atol=1e-9)
+    assert not np.allclose(two["add"][:, 2], two["add"][:, 1])
+    assert report["add_recall_pct"]["ADD-0.1d all"]["pass=1"] == single["add_recall_pct"]["ADD-0.1d all"]["N=2"]
+
+
+def test_passes_need_the_onnx_gmflow_refiner(tiny_set, tmp_path):
+    with pytest.raises(ValueError, match="--passes"):
+        ev.evaluate(ev.EvalConfig(data=str(tiny_set), method="init", iterations=(1,), default_iterations=1, passes=2,
+                                  out=str(tmp_path)), progress=False)
