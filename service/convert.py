@@ -72,7 +72,9 @@ def pose_to_proto(pose: np.ndarray) -> pb.Pose:
     return pb.Pose(rotation=pose[:3, :3].reshape(-1).tolist(), translation=pose[:3, 3].tolist())
 
 
-def iterations_from(requested: int, default: int, maximum: int, field: str = "iterations") -> int:
+def count_from(requested: int, default: int, maximum: int, field: str) -> int:
+    """A request's ``iterations`` or ``passes``: 0 means the server default, above the maximum is
+    refused (proto3 uint32: never negative)."""
     if requested == 0:
         return default
     if requested > maximum:

@@ -71,14 +71,14 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
         return check
 
     def _iterations(self, requested: int, default: int = 0) -> int:
-        return convert.iterations_from(requested, self._default_iterations(default), self.limits.max_iterations)
+        return convert.count_from(requested, self._default_iterations(default), self.limits.max_iterations, "iterations")
 
     def _default_iterations(self, default: int = 0) -> int:
         return min(default or self.limits.default_iterations, self.limits.max_iterations)
 
     def _passes(self, requested: int) -> int:
-        return convert.iterations_from(requested, min(self.limits.default_passes, self.limits.max_passes),
-                                       self.limits.max_passes, field="passes")
+        # create_server checks 1 <= default_passes <= max_passes
+        return convert.count_from(requested, self.limits.default_passes, self.limits.max_passes, "passes")
 
     def _check_object(self, catalog: ObjectCatalog, object_id: str, field: str) -> str:
         convert.object_id_from(object_id, field)
@@ -171,8 +171,7 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
                              max_image_pixels=self.limits.max_image_pixels,
                              max_objects_per_request=self.limits.max_objects_per_request, version=__version__,
                              default_track_iterations=self._default_iterations(self.limits.track_iterations),
-                             default_passes=min(self.limits.default_passes, self.limits.max_passes),
-                             max_passes=self.limits.max_passes)
+                             default_passes=self.limits.default_passes, max_passes=self.limits.max_passes)
 
     def TrackPose(self, request_iterator: Iterator[pb.TrackPoseRequest], context) -> Iterator[pb.TrackPoseResponse]:
         """State per stream: object, camera message, iterations and the last pose."""
