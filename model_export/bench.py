@@ -259,13 +259,14 @@ def stage_functions(pipeline, torch_side: TorchRefiner, case: Case) -> dict[str,
 
 
 def end_to_end_functions(pipeline, torch_side: TorchRefiner | None, case: Case, iterations: int,
-                         passes: int = 1) -> dict[str, Callable[[], object]]:
+                         passes: int = 1, polish_iterations: int = 0) -> dict[str, Callable[[], object]]:
     """The service path (decode -> pipeline.refine) and, given ``torch_side``, its eager twin."""
     from service.images import decode_encoded  # noqa: PLC0415
 
     def onnx():
         image = decode_encoded(case.png, MAX_IMAGE_PIXELS)
-        return pipeline.refine(image, case.K, [case.target], iterations, passes=passes)
+        return pipeline.refine(image, case.K, [case.target], iterations, passes=passes,
+                               polish_iterations=polish_iterations)
 
     fns = {"onnxruntime": onnx}
     if torch_side is not None:
@@ -318,14 +319,15 @@ def format_report(result: dict) -> str:
     lines = [f"Pipeline benchmark: {result['model']} ({result['input_size']}x{result['input_size']} crop), batch 1, "
              f"{result['threads']} threads, {result['cpu']} ({result['cpu_count']} CPUs), {result['repeats']} runs per row",
              "",
-             f"  {'stage':22s} {'onnxruntime ms':>20s} {'pytorch eager ms':>20s} {'eager / ORT':>12s}",
-             f"  {'':22s} {'median':>10s}{'p90':>10s} {'median':>10s}{'p90':>10s}"]
+             f"  {'stage':36s} {'onnxruntime ms':>20s} {'pytorch eager ms':>20s} {'eager / ORT':>12s}",
+             f"  {'':36s} {'median':>10s}{'p90':>10s} {'median':>10s}{'p90':>10s}"]
     for key, row in result["stages"].items():
         ort_row, pt_row = row.get("onnxruntime", row.get("shared")), row.get("pytorch", row.get("shared"))
         ratio = f"{pt_row['median_ms'] / ort_row['median_ms']:11.2f}x" if pt_row and "shared" not in row else f"{'-':>12s}"
-        label = ROW_LABELS.get(key, key.replace("end_to_end_N", "end-to-end N=").replace("_passes", ", passes "))
+        label = ROW_LABELS.get(key, key.replace("end_to_end_N", "end-to-end N=").replace("_passes", ", passes ")
+                                           .replace("_polish", ", polish "))
         eager = f"{pt_row['median_ms']:10.2f}{pt_row['p90_ms']:10.2f}" if pt_row else f"{'-':>10s}{'-':>10s}"
-        lines.append(f"  {label:22s} {ort_row['median_ms']:10.2f}{ort_row['p90_ms']:10.2f} {eager} {ratio}")
+        lines.append(f"  {label:36s} {ort_row['median_ms']:10.2f}{ort_row['p90_ms']:10.2f} {eager} {ratio}")
     peak = result["matmul_peak_gflops"]
     lines += ["", f"Compute ({result['flops_method']}):",
               f"  {'graph':10s} {'GFLOP':>8s} {'ORT GFLOP/s':>12s} {'% peak':>7s} {'eager GFLOP/s':>14s} {'% peak':>7s}"]
@@ -369,6 +371,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--iterations", type=int, nargs="+", default=[4, 8], help="N of the end-to-end rows")
     p.add_argument("--passes", type=int, nargs="*", default=[2, 3],
                    help="render-and-refine passes of the extra end-to-end rows (service path only, N = the first --iterations)")
+    p.add_argument("--polish", type=int, nargs="*", default=[2],
+                   help="classical polish iterations of the extra end-to-end rows: after one pass and after the "
+                        "most --passes (service path only)")
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--seed", type=int, default=0, help="scene seed")
@@ -428,6 +433,12 @@ def run(args: argparse.Namespace) -> int:
         samples = time_alternating(end_to_end_functions(pipeline, None, case, args.iterations[0], p),
                                    args.repeats, args.warmup)
         stages[f"end_to_end_N{args.iterations[0]}_passes{p}"] = {runtime: summarize(s) for runtime, s in samples.items()}
+    for k in (k for k in args.polish if k > 0):
+        for p in sorted({1, max(args.passes, default=1)}):
+            samples = time_alternating(end_to_end_functions(pipeline, None, case, args.iterations[0], p, k),
+                                       args.repeats, args.warmup)
+            key = f"end_to_end_N{args.iterations[0]}" + (f"_passes{p}" if p > 1 else "") + f"_polish{k}"
+            stages[key] = {runtime: summarize(s) for runtime, s in samples.items()}
 
     fns = stage_functions(pipeline, torch_side, case)
     compute = {}

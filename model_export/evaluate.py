@@ -29,8 +29,11 @@ The refiners:
   steps; passes after the first crop and render at the last refined pose from the set's full
   images, through the service's ``RefinementPipeline.another_pass``.  The report's columns are
   then the passes (``pass=1`` is the plain single-render result) instead of N;
+- ``gmflow`` with ``--polish K`` (onnx): after the passes, K iterations of the service's
+  classical polish (``RefinementPipeline.polish``, DIS flow + PnP on the full image), reported
+  as one more column, ``polish=K``;
 - ``gmflow`` with ``--backend torch``: the PyTorch model of a checkpoint;
-- ``classical``: OpenCV render-and-compare (DIS flow + PnP, ``model_export.classical``);
+- ``classical``: OpenCV render-and-compare (DIS flow + PnP, ``service.classical``), alone;
 - ``init``: the initial poses, unchanged.
 
 Writes ``<out>/report.json``, ``<out>/report.md`` and a BOP results CSV.
@@ -76,16 +79,25 @@ class EvalConfig:
     name: str = ""  # label in the report
     meshes: str = ""  # BOP sets: the dataset's models folder (VSD, exact symmetries); synth sets need none
     passes: int = 1  # gmflow/onnx: render-and-refine passes of default_iterations steps each
+    polish: int = 0  # gmflow/onnx: classical polish iterations after the last pass
+
+    @property
+    def full_image_passes(self) -> bool:
+        """Whether the refiner works pass by pass on the full images (passes or polish)."""
+        return self.passes > 1 or self.polish > 0
 
     def columns(self) -> dict[str, int]:
         """Report column -> index into each sample's trail of poses (0 = the initial pose)."""
-        if self.passes > 1:
-            return {"init": 0, **{f"pass={p}": p for p in range(1, self.passes + 1)}}
+        if self.full_image_passes:
+            polish = {f"polish={self.polish}": self.passes + 1} if self.polish else {}
+            return {"init": 0, **{f"pass={p}": p for p in range(1, self.passes + 1)}, **polish}
         return {"init": 0, **{f"N={k}": k for k in self.iterations}}
 
     @property
     def default_column(self) -> str:
         """The column that the headline, BOP metrics and AUROC use."""
+        if self.polish:
+            return f"polish={self.polish}"
         return f"pass={self.passes}" if self.passes > 1 else f"N={self.default_iterations}"
 
 
@@ -158,13 +170,14 @@ class BenchmarkObjects:
         self.objects = objects
         self._models: dict[str, SimpleNamespace] = {}
 
-    def register(self, object_id: int, points: np.ndarray) -> str:
+    def register(self, object_id: int, points: np.ndarray, diameter: float) -> str:
         key = str(object_id)
         if key not in self._models:
             mesh = self.objects.mesh(object_id)
             lo, hi = mesh.bounds
             corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-            self._models[key] = SimpleNamespace(mesh=mesh, points=points, bbox_corners=corners)
+            self._models[key] = SimpleNamespace(mesh=mesh, points=points, bbox_corners=corners,
+                                                info=SimpleNamespace(diameter=float(diameter)))
         return key
 
     def get(self, object_id: str) -> SimpleNamespace:
@@ -173,14 +186,17 @@ class BenchmarkObjects:
 
 class OnnxGMFlowPasses(OnnxGMFlow):
     """The service's multi-pass refinement: pass 1 on the benchmark's crop and render (as
-    :class:`OnnxGMFlow`), then ``another_pass`` from the full image.  ``refine`` returns the pose
-    after each pass (each of ``steps`` iterations) instead of after each iteration."""
+    :class:`OnnxGMFlow`), then ``another_pass`` from the full image, then (``polish`` > 0) the
+    classical polish.  ``refine`` returns the pose after each pass (each of ``steps``
+    iterations) and after the polish instead of after each iteration."""
 
-    def __init__(self, model_dir: str, threads: int, steps: int, objects: "ProceduralObjects | CatalogObjects") -> None:
+    def __init__(self, model_dir: str, threads: int, steps: int, objects: "ProceduralObjects | CatalogObjects",
+                 polish: int = 0) -> None:
         from service.rendering import RendererPool  # noqa: PLC0415
 
         super().__init__(model_dir, threads)
         self.steps = steps
+        self.polish_iterations = polish
         self.pipeline.catalog = self.catalog = BenchmarkObjects(objects)
         self.pipeline.renderers = RendererPool(self.model.spec.input_size, self.model.spec.input_size)
         self.images = ShardImages("--passes")
@@ -189,20 +205,28 @@ class OnnxGMFlowPasses(OnnxGMFlow):
         self.images.attach(data)
 
     def object_id(self, batch: dict[str, np.ndarray], i: int) -> str:
-        return self.catalog.register(int(batch["shape_seed"][i]), batch["points"][i])
+        return self.catalog.register(int(batch["shape_seed"][i]), batch["points"][i], batch["diameter"][i])
 
     def refine(self, batch: dict[str, np.ndarray], iterations: int) -> tuple[list[np.ndarray], np.ndarray]:
+        """``iterations`` = the columns after the initial pose: the passes, then the polish."""
+        passes = iterations - (1 if self.polish_iterations else 0)
         results, _, _ = self.pipeline.iterate(self.prepared(batch), self.steps)
         per_pass = [np.stack([r.pose for r in results])]
-        for _ in range(1, iterations):
+        for _ in range(1, passes):
             for j, index in enumerate(batch["index"]):
                 results[j] = self.pipeline.another_pass(self.images[int(index)], batch["K"][j].astype(np.float64),
                                                         [results[j]], self.steps)[0][0]
+            per_pass.append(np.stack([r.pose for r in results]))
+        if self.polish_iterations:
+            for j, index in enumerate(batch["index"]):
+                results[j] = self.pipeline.polish(self.images[int(index)], batch["K"][j].astype(np.float64),
+                                                  [results[j]], self.polish_iterations)[0]
             per_pass.append(np.stack([r.pose for r in results]))
         return per_pass, np.array([r.score for r in results])
 
     def close(self) -> None:
         self.pipeline.renderers.close()
+        self.pipeline.polish_renderers.close()
 
 
 class TorchGMFlow:
@@ -244,18 +268,19 @@ class InitialPoses:
 
 
 def make_refiner(cfg: EvalConfig, objects: "ProceduralObjects | CatalogObjects | None" = None) -> BatchRefiner:
-    if cfg.passes > 1 and (cfg.method != "gmflow" or cfg.backend != "onnx"):
-        raise ValueError("--passes applies to --method gmflow --backend onnx (the service's loop) only")
+    if cfg.full_image_passes and (cfg.method != "gmflow" or cfg.backend != "onnx"):
+        raise ValueError("--passes and --polish apply to --method gmflow --backend onnx (the service's loop) only")
     if cfg.method == "init":
         return InitialPoses()
     if cfg.method == "classical":
         from model_export.classical import ShardClassicalRefiner  # noqa: PLC0415
 
         return ShardClassicalRefiner()
-    if cfg.backend == "onnx" and cfg.passes > 1:
+    if cfg.backend == "onnx" and cfg.full_image_passes:
         if objects is None:
-            raise ValueError("--passes renders the objects again: a BOP set needs --meshes (its models folder)")
-        return OnnxGMFlowPasses(cfg.model, cfg.threads, cfg.default_iterations, objects)
+            raise ValueError("--passes and --polish render the objects again: a BOP set needs --meshes "
+                             "(its models folder)")
+        return OnnxGMFlowPasses(cfg.model, cfg.threads, cfg.default_iterations, objects, cfg.polish)
     if cfg.backend == "onnx":
         return OnnxGMFlow(cfg.model, cfg.threads)
     if cfg.backend == "torch":
@@ -520,8 +545,10 @@ def summarize(err: SampleErrors, cfg: EvalConfig) -> dict:
         "score_auroc_add01": None if cfg.method != "gmflow" else round(auroc(err.score, correct), 4),
         "seconds_per_refinement": round(err.seconds, 5),
         "seconds_note": f"wall time of the refiner per sample at batch {cfg.batch_size}, {cfg.threads} threads, "
-                        + (f"{cfg.passes} passes of N={cfg.default_iterations} (the first pass's crop and render "
-                           "excluded, the others' included)" if cfg.passes > 1 else
+                        + (f"{cfg.passes} passes of N={cfg.default_iterations}"
+                           + (f" and {cfg.polish} polish iterations" if cfg.polish else "")
+                           + " (the first pass's crop and render excluded, the others' included)"
+                           if cfg.full_image_passes else
                            f"N={max(cfg.iterations)} (crop and render excluded: see gmflow bench)"),
     }
 
@@ -597,6 +624,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True, command: str = "") -> dict:
     suffix = "" if cfg.method == "gmflow" and cfg.backend == "onnx" else "-" + cfg.method + (
         f"-{cfg.backend}" if cfg.method == "gmflow" else "")
     suffix += f"-passes{cfg.passes}" if cfg.passes > 1 else ""
+    suffix += f"-polish{cfg.polish}" if cfg.polish else ""
     out = Path(cfg.out or Path(cfg.model) / f"eval-{Path(cfg.data).name}{suffix}")
     out.mkdir(parents=True, exist_ok=True)
     (out / "report.json").write_text(json.dumps(report, indent=1))
@@ -630,11 +658,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--meshes", default="", help="BOP sets: the dataset's models folder (for VSD)")
     parser.add_argument("--passes", type=int, default=1,
                         help="render-and-refine passes of --default-iterations steps (gmflow/onnx; needs full images)")
+    parser.add_argument("--polish", type=int, default=0,
+                        help="classical polish iterations after the last pass (gmflow/onnx; needs full images)")
     args = parser.parse_args(argv)
     cfg = EvalConfig(data=args.data, model=args.model, method=args.method, backend=args.backend,
                      checkpoint=args.checkpoint, iterations=tuple(int(x) for x in args.iterations.split(",")),
                      default_iterations=args.default_iterations, batch_size=args.batch_size, limit=args.limit,
-                     threads=args.threads, out=args.out, name=args.name, meshes=args.meshes, passes=args.passes)
+                     threads=args.threads, out=args.out, name=args.name, meshes=args.meshes, passes=args.passes,
+                     polish=args.polish)
     report = evaluate(cfg, command="python -m model_export.evaluate " + " ".join(argv if argv is not None else sys.argv[1:]))
     print(markdown(report))
     print(f"wrote {report['out']}")

@@ -64,12 +64,13 @@ def _cmd_refine(args: argparse.Namespace) -> int:
     with _client(args) as client:
         try:
             result = client.refine_pose(data, K, args.object, pose0, iterations=args.iterations, return_trace=args.trace,
-                                        passes=args.passes)
+                                        passes=args.passes, polish_iterations=args.polish_iterations)
         except grpc.RpcError as err:
             print(f"{err.code().name}: {err.details()}", file=sys.stderr)
             return 1
         out = {"object_id": args.object, "pose": _pose_json(result.pose), "score": result.score,
-               "iterations": result.iterations_run, "passes": result.passes_run, "timings_ms": result.timings,
+               "iterations": result.iterations_run, "passes": result.passes_run,
+               "polish_updates": result.polish_updates, "timings_ms": result.timings,
                "request_id": result.request_id}
         if args.trace:
             out["trace"] = [_pose_json(p) for p in result.trace]
@@ -140,6 +141,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument(f"--{k}", type=float, required=True)
     p.add_argument("--iterations", type=int, default=0)
     p.add_argument("--passes", type=int, default=0, help="render-and-refine passes (0 = server default)")
+    p.add_argument("--polish-iterations", type=int, default=None,
+                   help="classical polish iterations after the last pass (0 = off; default: server default)")
     p.add_argument("--trace", action="store_true")
     p.add_argument("--overlay", default="", help="write a PNG with the outline at the initial (red) and refined (green) pose")
     p.add_argument("--objects", default="", help="objects folder (for --overlay)")
@@ -155,6 +158,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--occluded", action="store_true")
     p.add_argument("--iterations", type=int, default=0)
     p.add_argument("--passes", type=int, default=0, help="render-and-refine passes (0 = server default)")
+    p.add_argument("--polish-iterations", type=int, default=None,
+                   help="classical polish iterations after the last pass (0 = off; default: server default)")
     p.add_argument("--overlay", default="demo_overlay.png")
     p.set_defaults(func=_cmd_demo)
 

@@ -42,6 +42,7 @@ class Refined:
     request_id: str = ""
     object_id: str = ""
     passes_run: int = 1
+    polish_updates: int = 0  # classical polish iterations that moved the pose
 
 
 def pose_message(pose: np.ndarray) -> pb.Pose:
@@ -123,24 +124,26 @@ class PoseRefinerClient:
 
     def refine_pose(self, image: np.ndarray | bytes, K: np.ndarray, object_id: str, initial_pose: np.ndarray,
                     iterations: int = 0, return_trace: bool = False, timeout_s: float | None = None,
-                    request_id: str = "", passes: int = 0) -> Refined:
+                    request_id: str = "", passes: int = 0, polish_iterations: int | None = None) -> Refined:
+        """``passes`` 0 and ``polish_iterations`` None ask for the server's defaults."""
         req = pb.RefinePoseRequest(object_id=object_id, image=image_message(image), camera=camera_message(K),
                                    initial_pose=pose_message(initial_pose), iterations=iterations,
-                                   return_trace=return_trace, request_id=request_id, passes=passes)
+                                   return_trace=return_trace, request_id=request_id, passes=passes,
+                                   polish_iterations=polish_iterations)
         resp = self.stub.RefinePose(req, timeout=timeout_s or self.timeout_s)
         return Refined(pose_array(resp.pose), resp.score, [pose_array(p) for p in resp.trace], _timings(resp.timings),
-                       resp.iterations_run, resp.request_id, object_id, resp.passes_run)
+                       resp.iterations_run, resp.request_id, object_id, resp.passes_run, resp.polish_updates)
 
     def refine_poses(self, image: np.ndarray | bytes, K: np.ndarray, objects: Iterable[tuple[str, np.ndarray]],
                      iterations: int = 0, return_trace: bool = False, timeout_s: float | None = None,
-                     passes: int = 0) -> list[Refined]:
+                     passes: int = 0, polish_iterations: int | None = None) -> list[Refined]:
         req = pb.RefinePosesRequest(image=image_message(image), camera=camera_message(K), iterations=iterations,
-                                    return_trace=return_trace, passes=passes,
+                                    return_trace=return_trace, passes=passes, polish_iterations=polish_iterations,
                                     objects=[pb.ObjectPose(object_id=o, initial_pose=pose_message(p)) for o, p in objects])
         resp = self.stub.RefinePoses(req, timeout=timeout_s or self.timeout_s)
         timings = _timings(resp.timings)
         return [Refined(pose_array(r.pose), r.score, [pose_array(p) for p in r.trace], timings, resp.iterations_run,
-                        resp.request_id, r.object_id, r.passes_run) for r in resp.results]
+                        resp.request_id, r.object_id, r.passes_run, r.polish_updates) for r in resp.results]
 
     def list_objects(self) -> list[pb.ObjectDescription]:
         return list(self.stub.ListObjects(pb.ListObjectsRequest(), timeout=self.timeout_s).objects)

@@ -39,6 +39,10 @@ class ServerConfig:
     # per request; each more pass re-renders at the refined pose (see README: accuracy vs latency).
     default_passes: int = 1
     max_passes: int = 4
+    # Classical polish iterations after the last pass when a request leaves polish_iterations
+    # unset (0 = off): DIS flow + PnP at 256 px, sharper depth on well-visible objects (README).
+    default_polish_iterations: int = 0
+    max_polish_iterations: int = 3
     max_message_mb: int = 16  # gRPC receive limit; bigger messages are refused before decoding
     max_image_pixels: int = 4096 * 4096
     max_objects_per_request: int = 16

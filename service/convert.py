@@ -94,7 +94,7 @@ def timings_to_proto(times: StageTimes, total_ms: float) -> pb.StageTimings:
     ms = times.ms
     return pb.StageTimings(queue_ms=ms["queue"], decode_ms=ms["decode"], crop_ms=ms["crop"], render_ms=ms["render"],
                            encode_ms=ms["encode"], step_ms=ms["step"], project_ms=ms["project"], score_ms=ms["score"],
-                           total_ms=total_ms)
+                           polish_ms=ms["polish"], total_ms=total_ms)
 
 
 def target_from(object_id: str, pose: pb.Pose, id_field: str, pose_field: str) -> RefineTarget:
@@ -104,4 +104,4 @@ def target_from(object_id: str, pose: pb.Pose, id_field: str, pose_field: str) -
 def result_to_object(result: RefinementResult) -> pb.RefinedObject:
     return pb.RefinedObject(object_id=result.object_id, pose=pose_to_proto(result.pose),
                             trace=[pose_to_proto(p) for p in result.trace], score=result.score,
-                            passes_run=result.passes)
+                            passes_run=result.passes, polish_updates=result.polish_updates)

@@ -72,7 +72,7 @@ def run_demo(args: argparse.Namespace) -> int:
             object_id = scene.object_ids[0]
             ok, png = cv2.imencode(".png", cv2.cvtColor(scene.image, cv2.COLOR_RGB2BGR))
             result = client.refine_pose(png.tobytes(), scene.K, object_id, scene.poses_init[0], iterations=args.iterations,
-                                        passes=args.passes)
+                                        passes=args.passes, polish_iterations=args.polish_iterations)
     finally:
         if proc is not None:
             proc.terminate()
@@ -83,6 +83,7 @@ def run_demo(args: argparse.Namespace) -> int:
         "before": _errors(scene.poses_init[0], scene.poses_gt[0], obj.points, obj.info.diameter),
         "after": _errors(result.pose, scene.poses_gt[0], obj.points, obj.info.diameter),
         "score": round(result.score, 3), "iterations": result.iterations_run, "passes": result.passes_run,
+        "polish_updates": result.polish_updates,
         "server_ms": round(result.timings["total_ms"], 1), "overlay": args.overlay,
     }
     canvas = draw_outlines(scene.image, scene.K, obj.mesh, [(scene.poses_init[0], (255, 60, 60)), (result.pose, (60, 255, 60))])

@@ -312,15 +312,21 @@ class RequestSet:
         items = [[fix(m) for m in item] if self.rpc == "TrackPose" else fix(item) for item in self.items]
         return RequestSet(self.rpc, items)
 
-    def with_passes(self, passes: int) -> "RequestSet":
+    def with_passes(self, passes: int | None = None, polish_iterations: int | None = None) -> "RequestSet":
         """A copy whose RefinePose(s) requests ask for ``passes`` render-and-refine passes (0 =
-        server default).  TrackPose has no passes: its frames are refined once each."""
+        server default) and ``polish_iterations`` polish iterations; None leaves a field as it
+        is.  TrackPose has neither: its frames are refined once each."""
+        if passes is None and polish_iterations is None:
+            return self
         if self.rpc == "TrackPose":
-            raise ValueError("--passes applies to RefinePose and RefinePoses, not TrackPose")
+            raise ValueError("--passes and --polish-iterations apply to RefinePose and RefinePoses, not TrackPose")
 
         def fix(msg):
             msg = type(msg).FromString(msg.SerializeToString())
-            msg.passes = passes
+            if passes is not None:
+                msg.passes = passes
+            if polish_iterations is not None:
+                msg.polish_iterations = polish_iterations
             return msg
 
         return RequestSet(self.rpc, [fix(item) for item in self.items])
@@ -665,6 +671,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                      help="refinement steps per request (default: server default; a recorded file keeps its own)")
     req.add_argument("--passes", type=int, default=None,
                      help="render-and-refine passes per RefinePose(s) request (default: server default)")
+    req.add_argument("--polish-iterations", type=int, default=None,
+                     help="classical polish iterations per RefinePose(s) request (default: server default)")
     req.add_argument("--objects", default=ServerConfig().objects, help="objects folder the scenes are made from")
     req.add_argument("--scenes", type=int, default=8, help="distinct generated scenes, reused round-robin")
     req.add_argument("--objects-per-request", type=int, default=3, help="objects per RefinePoses request")
@@ -685,7 +693,7 @@ def requests_from(args: argparse.Namespace) -> RequestSet:
     else:
         requests = generate_requests(args.objects, args.rpc, args.scenes, args.iterations or 0,
                                      args.objects_per_request, args.track_frames, args.encoding, args.seed)
-    return requests.with_passes(args.passes) if args.passes is not None else requests
+    return requests.with_passes(args.passes, args.polish_iterations)
 
 
 def run_loadtest(args: argparse.Namespace) -> int:

@@ -5,7 +5,9 @@
     pose_to_flow(P_k) in numpy -> refined pose (camera frame), trace, timings, score.
 
 That is one pass, the paper's method.  A request may ask for more passes: each re-crops and
-re-renders at the previous pass's refined pose and runs the loop again from there.
+re-renders at the previous pass's refined pose and runs the loop again from there.  After the
+last pass a request may also ask for the classical polish (:mod:`service.classical`: DIS flow
+and PnP at full resolution, an update kept only when the render matches the image better).
 
 Cropping only changes the intrinsics (``K_crop = A K``), so the poses the network updates are
 already in the original camera frame.  All objects of a request run as one batch.
@@ -13,6 +15,7 @@ already in the original camera frame.  All objects of a request run as one batch
 
 from __future__ import annotations
 
+import threading
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
@@ -22,6 +25,7 @@ import numpy as np
 
 from service import geometry as geo
 from service.catalog import ObjectCatalog
+from service.classical import ClassicalConfig, ClassicalRefiner, RigidObject, polish_config
 from service.errors import InvalidArgument
 from service.model import OnnxRefinerModel
 from service.rendering import FIXED_LIGHTING, RendererPool, SceneItem
@@ -45,6 +49,7 @@ class RefinementResult:
     score: float  # in [0, 1], see SCORE_SCALE_PX
     flow_consistency_px: float
     passes: int = 1  # render-and-refine passes run for this object
+    polish_updates: int = 0  # classical polish iterations that moved the pose
 
 
 @dataclass
@@ -62,7 +67,7 @@ class StageTimes:
             self.ms[name] += 1e3 * (time.perf_counter() - t0)
 
 
-STAGES = ("queue", "decode", "crop", "render", "encode", "step", "project", "score")
+STAGES = ("queue", "decode", "crop", "render", "encode", "step", "project", "score", "polish")
 
 
 @dataclass
@@ -96,11 +101,17 @@ def prepare_rendered(target: RefineTarget, K_crop: np.ndarray, target_crop: np.n
 
 
 class RefinementPipeline:
-    def __init__(self, model: OnnxRefinerModel, catalog: ObjectCatalog, renderers: RendererPool) -> None:
+    def __init__(self, model: OnnxRefinerModel, catalog: ObjectCatalog, renderers: RendererPool,
+                 polish_renderers: RendererPool | None = None, polish: ClassicalConfig | None = None) -> None:
         self.model = model
         self.catalog = catalog
         self.renderers = renderers
         self.size = model.spec.input_size
+        self.polish_config = polish or polish_config()
+        # The polish renders at its own crop size; renderers (GL contexts) are made on first use.
+        self.polish_renderers = polish_renderers or RendererPool(self.polish_config.crop_size,
+                                                                 self.polish_config.crop_size)
+        self._polishers = threading.local()  # one ClassicalRefiner (renderer + DIS state) per thread
 
     def prepare(self, image: np.ndarray, K: np.ndarray, target: RefineTarget, times: StageTimes,
                 field_prefix: str = "initial_pose") -> PreparedObject:
@@ -134,6 +145,7 @@ class RefinementPipeline:
         times: StageTimes | None = None,
         field_prefixes: Sequence[str] | None = None,
         passes: int = 1,
+        polish_iterations: int = 0,
     ) -> tuple[list[RefinementResult], StageTimes, int]:
         """Refine every target in ``image`` (H, W, 3 uint8) with intrinsics ``K``.
 
@@ -142,6 +154,7 @@ class RefinementPipeline:
         refines from there (``iterations`` steps per pass; the trace runs on across passes).
         Why it helps: a single render can only be compared at the initial pose's scale, and
         depth (the object's scale in the crop) is where single-pass refinements fail.
+        ``polish_iterations`` > 0 runs :meth:`polish` after the last pass.
         Returns results in the order of ``targets``, the stage times and the number of
         iterations run per pass.
         """
@@ -153,7 +166,44 @@ class RefinementPipeline:
             results, more = self.another_pass(image, K, results, iterations, return_trace, check, times)
             if not more:
                 break
+        if polish_iterations:
+            results = self.polish(image, K, results, polish_iterations, return_trace, check, times)
         return results, times, n
+
+    def polish(
+        self,
+        image: np.ndarray,
+        K: np.ndarray,
+        results: Sequence[RefinementResult],
+        iterations: int,
+        return_trace: bool = False,
+        check: Callable[[], None] = lambda: None,
+        times: StageTimes | None = None,
+    ) -> list[RefinementResult]:
+        """The classical polish from each result's pose: ``iterations`` of crop, render, DIS flow
+        and PnP (:class:`service.classical.ClassicalRefiner`).  An update that makes the render
+        match the image worse is refused, and a pose whose render never matches the image
+        (occluded, textureless) keeps the network's result.  The score stays the network's."""
+        times = times or StageTimes()
+        refiner = self._polisher()
+        out = []
+        for r in results:
+            check()
+            with times.stage("polish"):
+                obj = self.catalog.get(r.object_id)
+                rigid = RigidObject(key=r.object_id, mesh=obj.mesh, points=obj.points, diameter=obj.info.diameter)
+                pose, info = refiner.refine_object(image, K, rigid, r.pose, iterations, check)
+            moved = sum(it.accepted for it in info.iterations) if not info.kept_initial else 0
+            out.append(replace(r, pose=pose, trace=r.trace + (info.trace if return_trace else []),
+                               polish_updates=moved))
+        return out
+
+    def _polisher(self) -> ClassicalRefiner:
+        refiner = getattr(self._polishers, "refiner", None)
+        if refiner is None:
+            refiner = ClassicalRefiner(None, self.polish_renderers.get(), config=self.polish_config)
+            self._polishers.refiner = refiner
+        return refiner
 
     def another_pass(
         self,

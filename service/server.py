@@ -24,6 +24,7 @@ from service.config import ServerConfig
 from service.interceptor import ErrorMappingInterceptor
 from service.model import OnnxRefinerModel
 from service.pipeline import RefinementPipeline
+from service.classical import polish_config
 from service.rendering import RendererPool
 from service.servicer import Limits, PoseRefinerServicer
 from service.telemetry import Telemetry
@@ -50,6 +51,7 @@ class ServerHandle:
     ready: threading.Event = field(default_factory=threading.Event)
     failed: list[BaseException] = field(default_factory=list)
     renderers: RendererPool | None = None
+    polish_renderers: RendererPool | None = None
     _metrics_server: object | None = None
 
     def wait_ready(self, timeout: float | None = None) -> bool:
@@ -75,6 +77,8 @@ class ServerHandle:
             self._metrics_server.shutdown()
         if self.renderers is not None:
             self.renderers.close()
+        if self.polish_renderers is not None:
+            self.polish_renderers.close()
 
 
 def _credentials(cfg: ServerConfig) -> grpc.ServerCredentials | None:
@@ -94,9 +98,11 @@ def _load(handle: ServerHandle) -> None:
         catalog = ObjectCatalog(cfg.objects, max_cache_bytes=cfg.mesh_cache_mb * 2**20)
         renderers = RendererPool(model.spec.input_size, model.spec.input_size)
         handle.renderers = renderers
+        polish = polish_config()
+        handle.polish_renderers = RendererPool(polish.crop_size, polish.crop_size)  # GL contexts on first use
         if handle.servicer.limits.default_iterations == 0:
             handle.servicer.limits.default_iterations = model.spec.default_iterations
-        pipeline = RefinementPipeline(model, catalog, renderers)
+        pipeline = RefinementPipeline(model, catalog, renderers, handle.polish_renderers, polish)
         if cfg.warmup:
             model.warmup((1, 2))
             for object_id in catalog.ids()[:64]:
@@ -115,11 +121,15 @@ def _load(handle: ServerHandle) -> None:
 def create_server(cfg: ServerConfig, load_in_background: bool = True) -> ServerHandle:
     if not 1 <= cfg.default_passes <= cfg.max_passes:
         raise ValueError(f"--default-passes {cfg.default_passes} must be in 1..--max-passes ({cfg.max_passes})")
+    if not 0 <= cfg.default_polish_iterations <= cfg.max_polish_iterations:
+        raise ValueError(f"--default-polish-iterations {cfg.default_polish_iterations} must be in "
+                         f"0..--max-polish-iterations ({cfg.max_polish_iterations})")
     telemetry = Telemetry()
     admission = AdmissionController(cfg.workers, cfg.queue_size)
     limits = Limits(cfg.default_iterations, cfg.max_iterations, cfg.max_image_pixels, cfg.max_objects_per_request,
                     track_iterations=cfg.track_iterations, default_passes=cfg.default_passes,
-                    max_passes=cfg.max_passes)
+                    max_passes=cfg.max_passes, default_polish_iterations=cfg.default_polish_iterations,
+                    max_polish_iterations=cfg.max_polish_iterations)
     servicer = PoseRefinerServicer(limits, admission, telemetry)
     capacity = cfg.workers + cfg.queue_size
     max_bytes = cfg.max_message_mb * 2**20

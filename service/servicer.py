@@ -32,6 +32,8 @@ class Limits:
     track_iterations: int = 0  # TrackPose's default (0 = default_iterations); capped by max_iterations
     default_passes: int = 1
     max_passes: int = 4
+    default_polish_iterations: int = 0
+    max_polish_iterations: int = 3
 
 
 class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
@@ -80,13 +82,23 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
         # create_server checks 1 <= default_passes <= max_passes
         return convert.count_from(requested, self.limits.default_passes, self.limits.max_passes, "passes")
 
+    def _polish_iterations(self, request) -> int:
+        # proto3 `optional`: unset means the server default, 0 means off (create_server checks
+        # 0 <= default <= max)
+        if not request.HasField("polish_iterations"):
+            return self.limits.default_polish_iterations
+        if request.polish_iterations > self.limits.max_polish_iterations:
+            raise InvalidArgument("polish_iterations", f"{request.polish_iterations} exceeds the server maximum of "
+                                  f"{self.limits.max_polish_iterations}")
+        return int(request.polish_iterations)
+
     def _check_object(self, catalog: ObjectCatalog, object_id: str, field: str) -> str:
         convert.object_id_from(object_id, field)
         catalog.info(object_id)  # NotFound early, before taking a worker
         return object_id
 
     def _run(self, context, decode: Callable[[], tuple[np.ndarray, np.ndarray]], targets: list[RefineTarget],
-             iterations: int, return_trace: bool, prefixes: list[str], passes: int = 1):
+             iterations: int, return_trace: bool, prefixes: list[str], passes: int = 1, polish_iterations: int = 0):
         pipeline, _ = self._ready()
         t0 = time.perf_counter()
         check = self._checker(context)
@@ -97,7 +109,7 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
             with times.stage("decode"):
                 image, K = decode()
             results, times, n = pipeline.refine(image, K, targets, iterations, return_trace, check, times, prefixes,
-                                                passes)
+                                                passes, polish_iterations)
         self.telemetry.observe_stages(times)
         self.telemetry.refined.inc(len(results))
         self.telemetry.iterations.inc(n * sum(r.passes for r in results))
@@ -121,14 +133,15 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
         target = convert.target_from(request.object_id, request.initial_pose, "object_id", "initial_pose")
         iterations = self._iterations(request.iterations)
         passes = self._passes(request.passes)
+        polish = self._polish_iterations(request)
         results, timings, n = self._run(context, self._decoder(request.image, request.camera), [target], iterations,
-                                        request.return_trace, ["initial_pose"], passes)
+                                        request.return_trace, ["initial_pose"], passes, polish)
         r = results[0]
         from service.logs import request_id  # noqa: PLC0415
 
         return pb.RefinePoseResponse(pose=convert.pose_to_proto(r.pose), trace=[convert.pose_to_proto(p) for p in r.trace],
                                      timings=timings, score=r.score, iterations_run=n, request_id=request_id.get(),
-                                     model=self.model_name, passes_run=r.passes)
+                                     model=self.model_name, passes_run=r.passes, polish_updates=r.polish_updates)
 
     def RefinePoses(self, request: pb.RefinePosesRequest, context) -> pb.RefinePosesResponse:
         _, catalog = self._ready()
@@ -145,8 +158,9 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
             prefixes.append(f"objects[{i}].initial_pose")
         iterations = self._iterations(request.iterations)
         passes = self._passes(request.passes)
+        polish = self._polish_iterations(request)
         results, timings, n = self._run(context, self._decoder(request.image, request.camera), targets, iterations,
-                                        request.return_trace, prefixes, passes)
+                                        request.return_trace, prefixes, passes, polish)
         from service.logs import request_id  # noqa: PLC0415
 
         return pb.RefinePosesResponse(results=[convert.result_to_object(r) for r in results], timings=timings,
@@ -171,7 +185,9 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
                              max_image_pixels=self.limits.max_image_pixels,
                              max_objects_per_request=self.limits.max_objects_per_request, version=__version__,
                              default_track_iterations=self._default_iterations(self.limits.track_iterations),
-                             default_passes=self.limits.default_passes, max_passes=self.limits.max_passes)
+                             default_passes=self.limits.default_passes, max_passes=self.limits.max_passes,
+                             default_polish_iterations=self.limits.default_polish_iterations,
+                             max_polish_iterations=self.limits.max_polish_iterations)
 
     def TrackPose(self, request_iterator: Iterator[pb.TrackPoseRequest], context) -> Iterator[pb.TrackPoseResponse]:
         """State per stream: object, camera message, iterations and the last pose."""

@@ -1,4 +1,4 @@
-"""The classical render-and-compare baseline (model_export.classical): DIS flow + RANSAC PnP
+"""The classical render-and-compare refiner (service.classical) and its shard adapter: DIS flow + RANSAC PnP
 must actually improve easy poses, and must keep the pose when there is nothing to lock on to."""
 
 from __future__ import annotations
@@ -8,9 +8,10 @@ import json
 import numpy as np
 import pytest
 
-from model_export.classical import ClassicalConfig, ClassicalRefiner, RigidObject, ShardClassicalRefiner
+from model_export.classical import ShardClassicalRefiner
 from model_export.shapes import make_shape
 from model_export.synth import synth_v1_config, write_shard
+from service.classical import ClassicalConfig, ClassicalRefiner, RigidObject
 from service.metrics import add
 from service.rendering import Renderer
 from service.scenes import HEIGHT, WIDTH, make_scene, perturb

@@ -138,7 +138,7 @@ def test_bench_pipeline_reports_every_stage_for_both_runtimes(tmp_path: Path) ->
     a smoke run (2 repeats): what it measures is checked, not how fast."""
     out = tmp_path / "bench.json"
     result = gmflow("bench", "pipeline", "--repeats", "2", "--warmup", "1", "--iterations", "1", "2",
-                    "--passes", "2", "--json", str(out), timeout_s=300)
+                    "--passes", "2", "--polish", "1", "--json", str(out), timeout_s=300)
     assert result.returncode == 0, f"{result.stdout}\n{result.stderr[-3000:]}"
     report = json.loads(out.read_text())
     stages = report["stages"]
@@ -157,3 +157,6 @@ def test_bench_pipeline_reports_every_stage_for_both_runtimes(tmp_path: Path) ->
     passes = stages["end_to_end_N1_passes2"]  # the service's two-pass mode: ORT only
     assert set(passes) == {"onnxruntime"} and passes["onnxruntime"]["runs"] == 2
     assert "end-to-end N=1, passes 2" in result.stdout
+    for key in ("end_to_end_N1_polish1", "end_to_end_N1_passes2_polish1"):  # the polish after 1 and 2 passes
+        assert set(stages[key]) == {"onnxruntime"} and stages[key]["onnxruntime"]["runs"] == 2
+    assert "end-to-end N=1, passes 2, polish 1" in result.stdout

@@ -91,6 +91,16 @@ def test_passes_outside_one_to_the_maximum_are_refused_at_startup(default_passes
         create_server(cfg)
 
 
+@pytest.mark.parametrize("default_polish, max_polish", [(4, 3), (1, 0)])
+def test_a_polish_default_above_the_maximum_is_refused_at_startup(default_polish, max_polish):
+    from service.server import create_server  # noqa: PLC0415
+
+    cfg = ServerConfig(port=0, metrics_port=-1, default_polish_iterations=default_polish,
+                       max_polish_iterations=max_polish)
+    with pytest.raises(ValueError, match="--default-polish-iterations"):
+        create_server(cfg)
+
+
 def test_gmflow_serve_applies_the_same_precedence(shipped_model_dir):
     """The real server: an environment value is used, and a flag beats the environment."""
     env = {"GMFLOW_MAX_ITERATIONS": "7", "GMFLOW_MAX_OBJECTS_PER_REQUEST": "5"}

@@ -154,7 +154,24 @@ def test_evaluate_with_passes_reports_one_column_per_pass(tiny_set, tmp_path):
     assert report["add_recall_pct"]["ADD-0.1d all"]["pass=1"] == single["add_recall_pct"]["ADD-0.1d all"]["N=2"]
 
 
+def test_evaluate_with_polish_adds_one_column_after_the_passes(tiny_set, tmp_path):
+    """--polish 1 after one pass: columns init, pass=1, polish=1; pass 1 is the single-pass
+    result and the headline (BOP, default column) is the polished one."""
+    single = ev.evaluate(ev.EvalConfig(data=str(tiny_set), model=str(model_dir()), iterations=(2,),
+                                       default_iterations=2, out=str(tmp_path / "one")), progress=False)
+    report = ev.evaluate(ev.EvalConfig(data=str(tiny_set), model=str(model_dir()), iterations=(2,),
+                                       default_iterations=2, polish=1, out=str(tmp_path / "pol")), progress=False)
+    assert list(report["add_recall_pct"]["ADD-0.1d all"]) == ["init", "pass=1", "polish=1", "count"]
+    assert set(report["bop"]) == {"init", "polish=1"}
+    one, pol = np.load(tmp_path / "one" / "errors.npz"), np.load(tmp_path / "pol" / "errors.npz")
+    np.testing.assert_allclose(pol["add"][:, 1], one["add"][:, 2], atol=1e-9)
+    assert "1 polish iterations" in report["seconds_note"]
+
+
 def test_passes_need_the_onnx_gmflow_refiner(tiny_set, tmp_path):
     with pytest.raises(ValueError, match="--passes"):
         ev.evaluate(ev.EvalConfig(data=str(tiny_set), method="init", iterations=(1,), default_iterations=1, passes=2,
                                   out=str(tmp_path)), progress=False)
+    with pytest.raises(ValueError, match="--polish"):
+        ev.evaluate(ev.EvalConfig(data=str(tiny_set), method="classical", iterations=(1,), default_iterations=1,
+                                  polish=1, out=str(tmp_path)), progress=False)

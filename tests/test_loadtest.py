@@ -111,6 +111,18 @@ def test_with_passes_sets_the_field_on_copies_and_refuses_track_streams():
         RequestSet("TrackPose", [[pb.TrackPoseRequest(start=pb.TrackStart(object_id="1"))]]).with_passes(2)
 
 
+def test_with_passes_sets_polish_iterations_with_presence():
+    """polish_iterations is a proto3 `optional`: 0 (off) must be sent as set, not as unset."""
+    requests = RequestSet("RefinePose", [_request(str(i), 10) for i in range(2)])
+    assert not any(m.HasField("polish_iterations") for m in requests.items)
+    off = requests.with_passes(polish_iterations=0)
+    assert all(m.HasField("polish_iterations") and m.polish_iterations == 0 for m in off.items)
+    assert [m.passes for m in off.items] == [0, 0]  # passes left as they were
+    two = requests.with_passes(2, 1)
+    assert [(m.passes, m.polish_iterations) for m in two.items] == [(2, 1), (2, 1)]
+    assert requests.with_passes() is requests
+
+
 def test_corrupt_request_files_are_refused(tmp_path):
     path = tmp_path / "requests.bin"
     write_requests(path, RequestSet("RefinePose", [_request("1", 500)]))

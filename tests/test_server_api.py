@@ -115,6 +115,8 @@ def test_server_info_reports_model_and_limits(stub, manifest):
     assert info.version == __version__
     assert info.default_passes == 1  # the paper's one render per request
     assert info.max_passes >= 2
+    assert info.default_polish_iterations == 0  # the polish is opt-in
+    assert info.max_polish_iterations >= 1
 
 
 def test_return_trace_gives_the_pose_after_every_iteration(stub, scenes):
@@ -181,6 +183,32 @@ def test_more_passes_render_again_and_continue_the_trace(stub, scenes, demo_cata
                                                                          initial_pose=pose_message(scenes[0].poses_init[0]))],
                                                   passes=2), timeout=TIMEOUT_S)
     assert [r.passes_run for r in many.results] == [2]
+
+
+def test_polish_iterations_run_the_classical_polish_after_the_last_pass(stub, scenes, demo_catalog):
+    """polish_iterations = 2 after three passes: the trace gets the polish's poses after the
+    passes' 12, its time is reported, and an unset field means the server default (off).  On
+    these well-visible scenes the polish must not make the median error worse (synth-v1's
+    measured gain: README, "Polish"); the per-scene ADD is printed for the record."""
+    passes, polished = [], []
+    for scene in scenes[:6]:
+        plain = stub.RefinePose(refine_request(scene, iterations=4, passes=3), timeout=TIMEOUT_S)
+        assert plain.polish_updates == 0 and plain.timings.polish_ms == 0  # unset: the server default, off
+        off = stub.RefinePose(refine_request(scene, iterations=4, passes=3, polish_iterations=0), timeout=TIMEOUT_S)
+        np.testing.assert_array_equal(pose_array(off.pose), pose_array(plain.pose))
+        resp = stub.RefinePose(refine_request(scene, iterations=4, passes=3, polish_iterations=2, return_trace=True),
+                               timeout=TIMEOUT_S)
+        assert len(resp.trace) == 12 + 2 and 0 <= resp.polish_updates <= 2
+        np.testing.assert_allclose(pose_array(resp.trace[11]), pose_array(plain.pose), atol=1e-6)
+        np.testing.assert_array_equal(pose_array(resp.trace[-1]), pose_array(resp.pose))
+        assert resp.timings.polish_ms > 0
+        if resp.polish_updates == 0:
+            np.testing.assert_allclose(pose_array(resp.pose), pose_array(plain.pose), atol=1e-9)
+        object_id, gt = scene.object_ids[0], scene.poses_gt[0]
+        passes.append(pose_error(demo_catalog, object_id, pose_array(plain.pose), gt))
+        polished.append(pose_error(demo_catalog, object_id, pose_array(resp.pose), gt))
+    print(f"\nADD(-S) mm, 3 passes {np.round(1e3 * np.array(passes), 1)}, + polish {np.round(1e3 * np.array(polished), 1)}")
+    assert np.median(polished) <= np.median(passes)
 
 
 def test_raw_png_and_jpeg_inputs(stub, scenes, demo_catalog):

@@ -45,7 +45,7 @@ class Pose(_message.Message):
     def __init__(self, rotation: _Optional[_Iterable[float]] = ..., translation: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class StageTimings(_message.Message):
-    __slots__ = ("queue_ms", "decode_ms", "crop_ms", "render_ms", "encode_ms", "step_ms", "project_ms", "score_ms", "total_ms")
+    __slots__ = ("queue_ms", "decode_ms", "crop_ms", "render_ms", "encode_ms", "step_ms", "project_ms", "score_ms", "total_ms", "polish_ms")
     QUEUE_MS_FIELD_NUMBER: _ClassVar[int]
     DECODE_MS_FIELD_NUMBER: _ClassVar[int]
     CROP_MS_FIELD_NUMBER: _ClassVar[int]
@@ -55,6 +55,7 @@ class StageTimings(_message.Message):
     PROJECT_MS_FIELD_NUMBER: _ClassVar[int]
     SCORE_MS_FIELD_NUMBER: _ClassVar[int]
     TOTAL_MS_FIELD_NUMBER: _ClassVar[int]
+    POLISH_MS_FIELD_NUMBER: _ClassVar[int]
     queue_ms: float
     decode_ms: float
     crop_ms: float
@@ -64,10 +65,11 @@ class StageTimings(_message.Message):
     project_ms: float
     score_ms: float
     total_ms: float
-    def __init__(self, queue_ms: _Optional[float] = ..., decode_ms: _Optional[float] = ..., crop_ms: _Optional[float] = ..., render_ms: _Optional[float] = ..., encode_ms: _Optional[float] = ..., step_ms: _Optional[float] = ..., project_ms: _Optional[float] = ..., score_ms: _Optional[float] = ..., total_ms: _Optional[float] = ...) -> None: ...
+    polish_ms: float
+    def __init__(self, queue_ms: _Optional[float] = ..., decode_ms: _Optional[float] = ..., crop_ms: _Optional[float] = ..., render_ms: _Optional[float] = ..., encode_ms: _Optional[float] = ..., step_ms: _Optional[float] = ..., project_ms: _Optional[float] = ..., score_ms: _Optional[float] = ..., total_ms: _Optional[float] = ..., polish_ms: _Optional[float] = ...) -> None: ...
 
 class RefinePoseRequest(_message.Message):
-    __slots__ = ("object_id", "image", "camera", "initial_pose", "iterations", "return_trace", "request_id", "passes")
+    __slots__ = ("object_id", "image", "camera", "initial_pose", "iterations", "return_trace", "request_id", "passes", "polish_iterations")
     OBJECT_ID_FIELD_NUMBER: _ClassVar[int]
     IMAGE_FIELD_NUMBER: _ClassVar[int]
     CAMERA_FIELD_NUMBER: _ClassVar[int]
@@ -76,6 +78,7 @@ class RefinePoseRequest(_message.Message):
     RETURN_TRACE_FIELD_NUMBER: _ClassVar[int]
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     PASSES_FIELD_NUMBER: _ClassVar[int]
+    POLISH_ITERATIONS_FIELD_NUMBER: _ClassVar[int]
     object_id: str
     image: Image
     camera: CameraIntrinsics
@@ -84,10 +87,11 @@ class RefinePoseRequest(_message.Message):
     return_trace: bool
     request_id: str
     passes: int
-    def __init__(self, object_id: _Optional[str] = ..., image: _Optional[_Union[Image, _Mapping]] = ..., camera: _Optional[_Union[CameraIntrinsics, _Mapping]] = ..., initial_pose: _Optional[_Union[Pose, _Mapping]] = ..., iterations: _Optional[int] = ..., return_trace: _Optional[bool] = ..., request_id: _Optional[str] = ..., passes: _Optional[int] = ...) -> None: ...
+    polish_iterations: int
+    def __init__(self, object_id: _Optional[str] = ..., image: _Optional[_Union[Image, _Mapping]] = ..., camera: _Optional[_Union[CameraIntrinsics, _Mapping]] = ..., initial_pose: _Optional[_Union[Pose, _Mapping]] = ..., iterations: _Optional[int] = ..., return_trace: _Optional[bool] = ..., request_id: _Optional[str] = ..., passes: _Optional[int] = ..., polish_iterations: _Optional[int] = ...) -> None: ...
 
 class RefinePoseResponse(_message.Message):
-    __slots__ = ("pose", "trace", "timings", "score", "iterations_run", "request_id", "model", "passes_run")
+    __slots__ = ("pose", "trace", "timings", "score", "iterations_run", "request_id", "model", "passes_run", "polish_updates")
     POSE_FIELD_NUMBER: _ClassVar[int]
     TRACE_FIELD_NUMBER: _ClassVar[int]
     TIMINGS_FIELD_NUMBER: _ClassVar[int]
@@ -96,6 +100,7 @@ class RefinePoseResponse(_message.Message):
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     MODEL_FIELD_NUMBER: _ClassVar[int]
     PASSES_RUN_FIELD_NUMBER: _ClassVar[int]
+    POLISH_UPDATES_FIELD_NUMBER: _ClassVar[int]
     pose: Pose
     trace: _containers.RepeatedCompositeFieldContainer[Pose]
     timings: StageTimings
@@ -104,7 +109,8 @@ class RefinePoseResponse(_message.Message):
     request_id: str
     model: str
     passes_run: int
-    def __init__(self, pose: _Optional[_Union[Pose, _Mapping]] = ..., trace: _Optional[_Iterable[_Union[Pose, _Mapping]]] = ..., timings: _Optional[_Union[StageTimings, _Mapping]] = ..., score: _Optional[float] = ..., iterations_run: _Optional[int] = ..., request_id: _Optional[str] = ..., model: _Optional[str] = ..., passes_run: _Optional[int] = ...) -> None: ...
+    polish_updates: int
+    def __init__(self, pose: _Optional[_Union[Pose, _Mapping]] = ..., trace: _Optional[_Iterable[_Union[Pose, _Mapping]]] = ..., timings: _Optional[_Union[StageTimings, _Mapping]] = ..., score: _Optional[float] = ..., iterations_run: _Optional[int] = ..., request_id: _Optional[str] = ..., model: _Optional[str] = ..., passes_run: _Optional[int] = ..., polish_updates: _Optional[int] = ...) -> None: ...
 
 class ObjectPose(_message.Message):
     __slots__ = ("object_id", "initial_pose")
@@ -115,7 +121,7 @@ class ObjectPose(_message.Message):
     def __init__(self, object_id: _Optional[str] = ..., initial_pose: _Optional[_Union[Pose, _Mapping]] = ...) -> None: ...
 
 class RefinePosesRequest(_message.Message):
-    __slots__ = ("image", "camera", "objects", "iterations", "return_trace", "request_id", "passes")
+    __slots__ = ("image", "camera", "objects", "iterations", "return_trace", "request_id", "passes", "polish_iterations")
     IMAGE_FIELD_NUMBER: _ClassVar[int]
     CAMERA_FIELD_NUMBER: _ClassVar[int]
     OBJECTS_FIELD_NUMBER: _ClassVar[int]
@@ -123,6 +129,7 @@ class RefinePosesRequest(_message.Message):
     RETURN_TRACE_FIELD_NUMBER: _ClassVar[int]
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     PASSES_FIELD_NUMBER: _ClassVar[int]
+    POLISH_ITERATIONS_FIELD_NUMBER: _ClassVar[int]
     image: Image
     camera: CameraIntrinsics
     objects: _containers.RepeatedCompositeFieldContainer[ObjectPose]
@@ -130,21 +137,24 @@ class RefinePosesRequest(_message.Message):
     return_trace: bool
     request_id: str
     passes: int
-    def __init__(self, image: _Optional[_Union[Image, _Mapping]] = ..., camera: _Optional[_Union[CameraIntrinsics, _Mapping]] = ..., objects: _Optional[_Iterable[_Union[ObjectPose, _Mapping]]] = ..., iterations: _Optional[int] = ..., return_trace: _Optional[bool] = ..., request_id: _Optional[str] = ..., passes: _Optional[int] = ...) -> None: ...
+    polish_iterations: int
+    def __init__(self, image: _Optional[_Union[Image, _Mapping]] = ..., camera: _Optional[_Union[CameraIntrinsics, _Mapping]] = ..., objects: _Optional[_Iterable[_Union[ObjectPose, _Mapping]]] = ..., iterations: _Optional[int] = ..., return_trace: _Optional[bool] = ..., request_id: _Optional[str] = ..., passes: _Optional[int] = ..., polish_iterations: _Optional[int] = ...) -> None: ...
 
 class RefinedObject(_message.Message):
-    __slots__ = ("object_id", "pose", "trace", "score", "passes_run")
+    __slots__ = ("object_id", "pose", "trace", "score", "passes_run", "polish_updates")
     OBJECT_ID_FIELD_NUMBER: _ClassVar[int]
     POSE_FIELD_NUMBER: _ClassVar[int]
     TRACE_FIELD_NUMBER: _ClassVar[int]
     SCORE_FIELD_NUMBER: _ClassVar[int]
     PASSES_RUN_FIELD_NUMBER: _ClassVar[int]
+    POLISH_UPDATES_FIELD_NUMBER: _ClassVar[int]
     object_id: str
     pose: Pose
     trace: _containers.RepeatedCompositeFieldContainer[Pose]
     score: float
     passes_run: int
-    def __init__(self, object_id: _Optional[str] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., trace: _Optional[_Iterable[_Union[Pose, _Mapping]]] = ..., score: _Optional[float] = ..., passes_run: _Optional[int] = ...) -> None: ...
+    polish_updates: int
+    def __init__(self, object_id: _Optional[str] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., trace: _Optional[_Iterable[_Union[Pose, _Mapping]]] = ..., score: _Optional[float] = ..., passes_run: _Optional[int] = ..., polish_updates: _Optional[int] = ...) -> None: ...
 
 class RefinePosesResponse(_message.Message):
     __slots__ = ("results", "timings", "iterations_run", "request_id", "model")
@@ -239,7 +249,7 @@ class GetServerInfoRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class ServerInfo(_message.Message):
-    __slots__ = ("model", "model_sha256", "input_size", "default_iterations", "max_iterations", "max_image_pixels", "max_objects_per_request", "version", "default_track_iterations", "default_passes", "max_passes")
+    __slots__ = ("model", "model_sha256", "input_size", "default_iterations", "max_iterations", "max_image_pixels", "max_objects_per_request", "version", "default_track_iterations", "default_passes", "max_passes", "default_polish_iterations", "max_polish_iterations")
     MODEL_FIELD_NUMBER: _ClassVar[int]
     MODEL_SHA256_FIELD_NUMBER: _ClassVar[int]
     INPUT_SIZE_FIELD_NUMBER: _ClassVar[int]
@@ -251,6 +261,8 @@ class ServerInfo(_message.Message):
     DEFAULT_TRACK_ITERATIONS_FIELD_NUMBER: _ClassVar[int]
     DEFAULT_PASSES_FIELD_NUMBER: _ClassVar[int]
     MAX_PASSES_FIELD_NUMBER: _ClassVar[int]
+    DEFAULT_POLISH_ITERATIONS_FIELD_NUMBER: _ClassVar[int]
+    MAX_POLISH_ITERATIONS_FIELD_NUMBER: _ClassVar[int]
     model: str
     model_sha256: str
     input_size: int
@@ -262,4 +274,6 @@ class ServerInfo(_message.Message):
     default_track_iterations: int
     default_passes: int
     max_passes: int
-    def __init__(self, model: _Optional[str] = ..., model_sha256: _Optional[str] = ..., input_size: _Optional[int] = ..., default_iterations: _Optional[int] = ..., max_iterations: _Optional[int] = ..., max_image_pixels: _Optional[int] = ..., max_objects_per_request: _Optional[int] = ..., version: _Optional[str] = ..., default_track_iterations: _Optional[int] = ..., default_passes: _Optional[int] = ..., max_passes: _Optional[int] = ...) -> None: ...
+    default_polish_iterations: int
+    max_polish_iterations: int
+    def __init__(self, model: _Optional[str] = ..., model_sha256: _Optional[str] = ..., input_size: _Optional[int] = ..., default_iterations: _Optional[int] = ..., max_iterations: _Optional[int] = ..., max_image_pixels: _Optional[int] = ..., max_objects_per_request: _Optional[int] = ..., version: _Optional[str] = ..., default_track_iterations: _Optional[int] = ..., default_passes: _Optional[int] = ..., max_passes: _Optional[int] = ..., default_polish_iterations: _Optional[int] = ..., max_polish_iterations: _Optional[int] = ...) -> None: ...
