@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Re-measure every published number for the shipped model (and the ablations, when exported):
-# the synth-v1 evaluation reports (one pass, and 1-4 render-and-refine passes), the pipeline
-# benchmark, the three sweeps (Fig. 5, 6a, 6b), the qualitative figure, the service benchmark,
+# the synth-v1 evaluation reports (one pass, 1-4 render-and-refine passes, and 1-3 passes with
+# the classical polish), the polish settings, the pipeline benchmark (passes and polish rows
+# included), the three sweeps (Fig. 5, 6a, 6b), the qualitative figure, the service benchmark,
 # and the docs/results.md tables they fill.
 #
 #   scripts/remeasure.sh [MODEL_DIR] [ABLATIONS_DIR]
@@ -11,7 +12,7 @@
 # gmflow-small-control, B0 in gmflow-small-nogmc, C0 in gmflow-small-noshape; a missing one is
 # reported as not trained.
 # Needs the dev venv (make venv-dev) and data/synth-v1; the sweep sets under data/sweeps/ are
-# generated on first use.  About 10 minutes on two cores with cached classical results; run it
+# generated on first use.  About 30 minutes on two cores with cached classical results; run it
 # with nothing else on the CPU, since the benchmarks time this machine.
 set -euo pipefail
 
@@ -25,7 +26,14 @@ EXTRA=(--extra-model "A0 +5k fine-tune (control)=$ABLATIONS/gmflow-small-control
 set -x
 "$PY" -m model_export.evaluate --model "$MODEL" --data data/synth-v1 --threads 2
 "$PY" -m model_export.evaluate --model "$MODEL" --data data/synth-v1 --threads 2 --passes 4
-"$PY" -m service.cli bench pipeline --model "$MODEL" --threads 2 --json docs/results/bench_pipeline.json \
+for passes in 1 2 3; do
+    "$PY" -m model_export.evaluate --model "$MODEL" --data data/synth-v1 --threads 2 --passes "$passes" --polish 2
+done
+"$PY" scripts/polish_variants.py --model "$MODEL" --passes 1 --variants '[{}, {"dis_preset": 1}]' \
+    > docs/results/polish_variants_pass1.txt
+"$PY" scripts/polish_variants.py --model "$MODEL" --passes 3 --max-visib 0.7 --variants '[{}, {"min_alignment": 0.3}]' \
+    > docs/results/polish_variants_pass3_occluded.txt
+"$PY" -m service.cli bench pipeline --model "$MODEL" --threads 2 --polish 1 2 --json docs/results/bench_pipeline.json \
     > docs/results/bench_pipeline.txt
 "$PY" -m model_export.sweeps --model "$MODEL" --sweeps iterations --methods gmflow,classical,init "${EXTRA[@]}" \
     --classical-samples 270 --out docs/results --bench-json docs/results/bench_pipeline.json

@@ -257,8 +257,8 @@ class ClassicalRefiner:
         subsample[:: cfg.sample_stride, :: cfg.sample_stride] = True
         keep &= subsample
 
-        points_obj = geo.backproject_depth(view.depth, view.K_crop, view.pose)
-        return points_obj[keep].astype(np.float64), matched[keep].astype(np.float64)
+        rows, cols = np.nonzero(keep)
+        return geo.backproject_pixels(view.depth, rows, cols, view.K_crop, view.pose), matched[keep].astype(np.float64)
 
     def _solve_pnp(self, object_points: np.ndarray, image_points: np.ndarray, K_crop: np.ndarray,
                    pose: np.ndarray) -> tuple[np.ndarray | None, int]:

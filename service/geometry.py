@@ -177,6 +177,17 @@ def backproject_depth(depth: np.ndarray, K: np.ndarray, pose: np.ndarray) -> np.
     return np.where((depth > 0)[..., None], points_obj, 0.0)
 
 
+def backproject_pixels(depth: np.ndarray, rows: np.ndarray, cols: np.ndarray, K: np.ndarray,
+                       pose: np.ndarray) -> np.ndarray:
+    """:func:`backproject_depth` at the pixels ``(rows, cols)`` only: ``(M, 3)`` object-frame
+    points (for a few sampled pixels it skips transforming the whole map)."""
+    z = depth[rows, cols]
+    uv1 = np.stack([cols, rows, np.ones_like(rows)], axis=-1).astype(np.float64)
+    points_cam = (uv1 @ np.linalg.inv(K).T) * z[:, None]
+    inv = invert_pose(pose)
+    return points_cam @ inv[:3, :3].T + inv[:3, 3]
+
+
 def pose_to_flow(points_obj: np.ndarray, mask: np.ndarray, K: np.ndarray, pose: np.ndarray) -> np.ndarray:
     """Dense pose-induced flow (the paper's shape constraint), in crop pixels.
 
