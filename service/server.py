@@ -159,7 +159,7 @@ def create_server(cfg: ServerConfig, load_in_background: bool = True) -> ServerH
         "cache_bytes": servicer.catalog.cached_bytes if servicer.catalog else 0,
         "cache_hits": servicer.catalog.hits if servicer.catalog else 0,
         "cache_misses": servicer.catalog.misses if servicer.catalog else 0,
-        "renderers": handle.renderers.count if handle.renderers else 0,
+        "renderers": sum(pool.count for pool in (handle.renderers, handle.polish_renderers) if pool is not None),
     })
     if cfg.metrics_port >= 0:
         from prometheus_client import start_http_server  # noqa: PLC0415

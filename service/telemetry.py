@@ -25,7 +25,7 @@ class _LiveGauges:
         yield GaugeMetricFamily("gmflow_requests_queued", "Admitted requests waiting for a worker", value=values.get("queued", 0))
         yield GaugeMetricFamily("gmflow_ready", "1 when the model is loaded and warmed up", value=values.get("ready", 0))
         yield GaugeMetricFamily("gmflow_mesh_cache_bytes", "Bytes held by the object mesh cache", value=values.get("cache_bytes", 0))
-        yield GaugeMetricFamily("gmflow_renderers", "GL renderers (one per worker thread that rendered)", value=values.get("renderers", 0))
+        yield GaugeMetricFamily("gmflow_renderers", "GL renderers (one per worker thread that rendered, and one per thread that polished)", value=values.get("renderers", 0))
         yield CounterMetricFamily("gmflow_mesh_cache_hits", "Object mesh cache hits", value=values.get("cache_hits", 0))
         yield CounterMetricFamily("gmflow_mesh_cache_misses", "Object mesh cache misses (mesh loads)", value=values.get("cache_misses", 0))
 

@@ -99,6 +99,16 @@ def test_refine_accepts_an_inline_4x4_pose(server, scene, scene_files):
     np.testing.assert_allclose(inline["pose"]["translation"], from_file["pose"]["translation"], atol=1e-9)
 
 
+def test_refine_passes_the_polish_flag_through(server, scene, scene_files):
+    image_path, pose_path = scene_files
+    args = ("refine", "--target", server.target, "--image", str(image_path), "--object", scene.object_ids[0],
+            "--pose", f"@{pose_path}", *intrinsics_flags(scene.K))
+    plain = parse_json_output(gmflow(*args))
+    polished = parse_json_output(gmflow(*args, "--polish-iterations", "1"))
+    assert plain["polish_updates"] == 0 and plain["timings_ms"]["polish_ms"] == 0
+    assert polished["polish_updates"] in (0, 1) and polished["timings_ms"]["polish_ms"] > 0
+
+
 def test_refine_fails_with_the_status_for_an_unknown_object(server, scene, scene_files):
     image_path, pose_path = scene_files
     result = gmflow("refine", "--target", server.target, "--image", str(image_path), "--object", "4040",

@@ -2,7 +2,7 @@
 
 Bounds (stated here, reported in the README): resident memory grows by less than
 ``RSS_GROWTH_BOUND_MB`` between the end of warm-up and the end of the run; GL renderers never
-exceed the RPC thread pool (one per thread at most) and stop growing; the mesh cache loads each
+exceed two per RPC thread (the refinement's and the polish's, one each per thread at most); the mesh cache loads each
 mesh once and stays within its budget; the server-side median latency of the last 20 % of
 calls is within ``DRIFT_FACTOR`` of the first 20 %."""
 
@@ -37,7 +37,8 @@ TIMEOUT_S = 30.0
 @pytest.fixture(scope="module")
 def workload(demo_catalog) -> list[tuple[str, object]]:
     """One request per kind and object, cycled: single refinements of every object, a batched
-    pair, a short track, and a refused request (errors must not leak either)."""
+    pair, a short track, a two-pass refinement with the polish (its own 256² renderers), and a
+    refused request (errors must not leak either)."""
     singles = make_scenes(demo_catalog, 6, seed=61)
     pair = make_scenes(demo_catalog, 1, seed=67, object_ids=["2", "6"])[0]
     kinds: list[tuple[str, object]] = [("RefinePose", refine_request(s)) for s in singles]
@@ -48,6 +49,7 @@ def workload(demo_catalog) -> list[tuple[str, object]]:
                                                     initial_pose=pose_message(singles[0].poses_init[0])))
     frames = [pb.TrackPoseRequest(frame=pb.TrackFrame(image=image_message(singles[0].image), frame_id=i)) for i in range(2)]
     kinds.append(("TrackPose", [start, *frames]))
+    kinds.append(("Polished", refine_request(singles[2], passes=2, polish_iterations=1)))
     bad = refine_request(singles[1])
     bad.initial_pose.rotation[0] = 3.0
     kinds.append(("Refused", bad))
@@ -74,6 +76,9 @@ def test_soak(shipped_model_dir, workload):
                     assert len(stub.RefinePoses(request, timeout=TIMEOUT_S).results) == 2
                 elif kind == "TrackPose":
                     assert len(list(stub.TrackPose(iter(request), timeout=TIMEOUT_S))) == 2
+                elif kind == "Polished":
+                    resp = stub.RefinePose(request, timeout=TIMEOUT_S)
+                    assert resp.passes_run == 2 and resp.timings.polish_ms > 0
                 else:
                     try:
                         stub.RefinePose(request, timeout=TIMEOUT_S)
@@ -121,11 +126,11 @@ def test_soak(shipped_model_dir, workload):
           f"{growth_mb:.1f} MB; renderers {renderers_warm:.0f} -> {renderers_end:.0f}")
     assert growth_mb < RSS_GROWTH_BOUND_MB, rss_curve
 
-    # Renderers: one per RPC thread at most (GL contexts are per thread). A pool thread that
-    # serves its first refinement late in the run adds one then, so the bound (not "no growth
-    # late") is the invariant: a leak would exceed it.
+    # Renderers: one per RPC thread at most for the refinement and one for the polish (GL
+    # contexts are per thread). A pool thread that serves its first refinement late in the run
+    # adds one then, so the bound (not "no growth late") is the invariant: a leak would exceed it.
     renderer_curve = [v[1] for _, v in sorted(samples.items())]
-    assert max(renderer_curve) <= WORKERS + QUEUE + EXTRA_THREADS, renderer_curve
+    assert max(renderer_curve) <= 2 * (WORKERS + QUEUE + EXTRA_THREADS), renderer_curve
     # Mesh cache: every mesh loaded once (at warm-up), nothing reloaded or accumulated.
     assert metrics.value("gmflow_mesh_cache_misses_total") == 6
     assert cache_end == cache_warm
