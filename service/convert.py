@@ -82,6 +82,17 @@ def count_from(requested: int, default: int, maximum: int, field: str) -> int:
     return int(requested)
 
 
+def optional_count_from(message, field: str, default: int, maximum: int) -> int:
+    """A proto3 ``optional`` count such as ``polish_iterations``: unset means the server default,
+    0 means none, above the maximum is refused."""
+    if not message.HasField(field):
+        return default
+    requested = getattr(message, field)
+    if requested > maximum:
+        raise InvalidArgument(field, f"{requested} exceeds the server maximum of {maximum}")
+    return int(requested)
+
+
 def object_id_from(object_id: str, field: str = "object_id") -> str:
     if not object_id:
         raise InvalidArgument(field, "is empty")

@@ -20,11 +20,11 @@ from gmflow.v1 import refiner_pb2, refiner_pb2_grpc
 from service import logs
 from service.admission import AdmissionController
 from service.catalog import ObjectCatalog
+from service.classical import polish_config
 from service.config import ServerConfig
 from service.interceptor import ErrorMappingInterceptor
 from service.model import OnnxRefinerModel
 from service.pipeline import RefinementPipeline
-from service.classical import polish_config
 from service.rendering import RendererPool
 from service.servicer import Limits, PoseRefinerServicer
 from service.telemetry import Telemetry

@@ -82,15 +82,10 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
         # create_server checks 1 <= default_passes <= max_passes
         return convert.count_from(requested, self.limits.default_passes, self.limits.max_passes, "passes")
 
-    def _polish_iterations(self, request) -> int:
-        # proto3 `optional`: unset means the server default, 0 means off (create_server checks
-        # 0 <= default <= max)
-        if not request.HasField("polish_iterations"):
-            return self.limits.default_polish_iterations
-        if request.polish_iterations > self.limits.max_polish_iterations:
-            raise InvalidArgument("polish_iterations", f"{request.polish_iterations} exceeds the server maximum of "
-                                  f"{self.limits.max_polish_iterations}")
-        return int(request.polish_iterations)
+    def _polish_iterations(self, request: pb.RefinePoseRequest | pb.RefinePosesRequest) -> int:
+        # create_server checks 0 <= default_polish_iterations <= max_polish_iterations
+        return convert.optional_count_from(request, "polish_iterations", self.limits.default_polish_iterations,
+                                           self.limits.max_polish_iterations)
 
     def _check_object(self, catalog: ObjectCatalog, object_id: str, field: str) -> str:
         convert.object_id_from(object_id, field)

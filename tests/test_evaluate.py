@@ -138,13 +138,17 @@ def test_the_error_budget_of_the_initial_poses_matches_a_direct_computation(tiny
     assert "true depth" in (tmp_path / "report.md").read_text()
 
 
+def _evaluate_n2(tiny_set, out, **fields) -> dict:
+    """The shipped model on the tiny set at N = 2, report in ``out``; ``fields`` set EvalConfig."""
+    return ev.evaluate(ev.EvalConfig(data=str(tiny_set), model=str(model_dir()), iterations=(2,), default_iterations=2,
+                                     out=str(out), **fields), progress=False)
+
+
 def test_evaluate_with_passes_reports_one_column_per_pass(tiny_set, tmp_path):
     """--passes 2: the columns are the passes; pass 1 is exactly the single-pass N = 2 result,
     pass 2 renders again at it (the service's another_pass) and moves the poses further."""
-    single = ev.evaluate(ev.EvalConfig(data=str(tiny_set), model=str(model_dir()), iterations=(2,),
-                                       default_iterations=2, out=str(tmp_path / "one")), progress=False)
-    report = ev.evaluate(ev.EvalConfig(data=str(tiny_set), model=str(model_dir()), iterations=(2,),
-                                       default_iterations=2, passes=2, out=str(tmp_path / "two")), progress=False)
+    single = _evaluate_n2(tiny_set, tmp_path / "one")
+    report = _evaluate_n2(tiny_set, tmp_path / "two", passes=2)
     assert list(report["add_recall_pct"]["ADD-0.1d all"]) == ["init", "pass=1", "pass=2", "count"]
     assert set(report["bop"]) == {"init", "pass=2"}
     one, two = np.load(tmp_path / "one" / "errors.npz"), np.load(tmp_path / "two" / "errors.npz")
@@ -157,10 +161,8 @@ def test_evaluate_with_passes_reports_one_column_per_pass(tiny_set, tmp_path):
 def test_evaluate_with_polish_adds_one_column_after_the_passes(tiny_set, tmp_path):
     """--polish 1 after one pass: columns init, pass=1, polish=1; pass 1 is the single-pass
     result and the headline (BOP, default column) is the polished one."""
-    single = ev.evaluate(ev.EvalConfig(data=str(tiny_set), model=str(model_dir()), iterations=(2,),
-                                       default_iterations=2, out=str(tmp_path / "one")), progress=False)
-    report = ev.evaluate(ev.EvalConfig(data=str(tiny_set), model=str(model_dir()), iterations=(2,),
-                                       default_iterations=2, polish=1, out=str(tmp_path / "pol")), progress=False)
+    _evaluate_n2(tiny_set, tmp_path / "one")
+    report = _evaluate_n2(tiny_set, tmp_path / "pol", polish=1)
     assert list(report["add_recall_pct"]["ADD-0.1d all"]) == ["init", "pass=1", "polish=1", "count"]
     assert set(report["bop"]) == {"init", "polish=1"}
     one, pol = np.load(tmp_path / "one" / "errors.npz"), np.load(tmp_path / "pol" / "errors.npz")

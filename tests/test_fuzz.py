@@ -119,23 +119,25 @@ def poses(valid: ValidCase) -> st.SearchStrategy[pb.Pose | None]:
 
 
 def refine_pose_requests(valid: ValidCase) -> st.SearchStrategy[pb.RefinePoseRequest]:
-    def build(object_id, image, camera, pose, iterations, trace, request_id, passes):
+    def build(object_id, image, camera, pose, iterations, trace, request_id, passes, polish):
         req = pb.RefinePoseRequest(object_id=object_id, iterations=iterations, return_trace=trace, request_id=request_id,
-                                   passes=passes)
+                                   passes=passes, polish_iterations=polish)  # None: unset
         for name, value in (("image", image), ("camera", camera), ("initial_pose", pose)):
             if value is not None:
                 getattr(req, name).CopyFrom(value)
         return req
 
     anything = st.builds(build, st.one_of(st.just(valid.object_id), object_ids), images(valid), cameras(valid),
-                         poses(valid), odd_uint32, st.booleans(), st.text(max_size=40), odd_uint32)
+                         poses(valid), odd_uint32, st.booleans(), st.text(max_size=40), odd_uint32,
+                         st.one_of(st.none(), odd_uint32))
     # One field corrupted, the rest valid: reaches the checks behind the first one (and the
     # pipeline itself) far more often than all fields drawn at random.
     base = dict(object_id=st.just(valid.object_id), image=st.just(valid.raw()), camera=st.just(camera_message(valid.K)),
                 pose=st.just(pose_message(valid.pose)), iterations=st.integers(0, 3), trace=st.booleans(),
-                request_id=st.just(""), passes=st.integers(0, 2))
+                request_id=st.just(""), passes=st.integers(0, 2), polish=st.none())
     fuzzed = dict(object_id=object_ids, image=images(valid), camera=cameras(valid), pose=poses(valid),
-                  iterations=odd_uint32, request_id=st.text(max_size=40), passes=odd_uint32)
+                  iterations=odd_uint32, request_id=st.text(max_size=40), passes=odd_uint32,
+                  polish=st.one_of(st.none(), odd_uint32))
     one_field = st.sampled_from(sorted(fuzzed)).flatmap(
         lambda name: st.builds(build, **{**base, name: fuzzed[name]}))
     return st.one_of(anything, one_field)
