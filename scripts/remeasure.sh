@@ -33,6 +33,9 @@ done
     > docs/results/polish_variants_pass1.txt
 "$PY" scripts/polish_variants.py --model "$MODEL" --passes 3 --max-visib 0.7 --variants '[{}, {"min_alignment": 0.3}]' \
     > docs/results/polish_variants_pass3_occluded.txt
+"$PY" scripts/polish_variants.py --model "$MODEL" --passes 3 --max-visib 0.4 \
+    --variants '[{}, {"min_alignment": -1.0, "alignment_tolerance": 2.0}]' \
+    > docs/results/polish_variants_pass3_below04_unguarded.txt
 "$PY" -m service.cli bench pipeline --model "$MODEL" --threads 2 --polish 1 2 --json docs/results/bench_pipeline.json \
     > docs/results/bench_pipeline.txt
 "$PY" -m model_export.sweeps --model "$MODEL" --sweeps iterations --methods gmflow,classical,init "${EXTRA[@]}" \
