@@ -168,13 +168,10 @@ def backproject_depth(depth: np.ndarray, K: np.ndarray, pose: np.ndarray) -> np.
     ``depth`` is ``(H, W)`` metres (0 = background); returns ``(H, W, 3)`` object-frame points
     (0 where depth is 0).  This is done once per request, at the initial pose P0.
     """
-    h, w = depth.shape
-    uv1 = np.concatenate([pixel_grid(h, w), np.ones((h, w, 1))], axis=-1)
-    rays = uv1 @ np.linalg.inv(K).T  # (H, W, 3), z = 1
-    points_cam = rays * depth[..., None]
-    inv = invert_pose(pose)
-    points_obj = points_cam @ inv[:3, :3].T + inv[:3, 3]
-    return np.where((depth > 0)[..., None], points_obj, 0.0)
+    rows, cols = np.nonzero(depth > 0)
+    points_obj = np.zeros(depth.shape + (3,))
+    points_obj[rows, cols] = backproject_pixels(depth, rows, cols, K, pose)
+    return points_obj
 
 
 def backproject_pixels(depth: np.ndarray, rows: np.ndarray, cols: np.ndarray, K: np.ndarray,
