@@ -82,14 +82,14 @@ def count_from(requested: int, default: int, maximum: int, field: str) -> int:
     return int(requested)
 
 
-def optional_count_from(message, field: str, default: int, maximum: int) -> int:
+def optional_count_from(message, field: str, default: int, maximum: int, path: str = "") -> int:
     """A proto3 ``optional`` count such as ``polish_iterations``: unset means the server default,
-    0 means none, above the maximum is refused."""
+    0 means none, above the maximum is refused (the error names ``path``, default ``field``)."""
     if not message.HasField(field):
         return default
     requested = getattr(message, field)
     if requested > maximum:
-        raise InvalidArgument(field, f"{requested} exceeds the server maximum of {maximum}")
+        raise InvalidArgument(path or field, f"{requested} exceeds the server maximum of {maximum}")
     return int(requested)
 
 

@@ -313,23 +313,28 @@ class RequestSet:
         return RequestSet(self.rpc, items)
 
     def with_passes(self, passes: int | None = None, polish_iterations: int | None = None) -> "RequestSet":
-        """A copy whose RefinePose(s) requests ask for ``passes`` render-and-refine passes (0 =
-        server default) and ``polish_iterations`` polish iterations; None leaves a field as it
-        is.  TrackPose has neither: its frames are refined once each."""
+        """A copy whose requests ask for ``passes`` render-and-refine passes (0 = server default)
+        and ``polish_iterations`` polish iterations; None leaves a field as it is.  TrackPose
+        has no passes (its frames are refined once each); its polish is set in TrackStart."""
         if passes is None and polish_iterations is None:
             return self
-        if self.rpc == "TrackPose":
-            raise ValueError("--passes and --polish-iterations apply to RefinePose and RefinePoses, not TrackPose")
+        if self.rpc == "TrackPose" and passes is not None:
+            raise ValueError("--passes applies to RefinePose and RefinePoses, not TrackPose")
 
         def fix(msg):
             msg = type(msg).FromString(msg.SerializeToString())
+            if isinstance(msg, pb.TrackPoseRequest):
+                if msg.HasField("start"):
+                    msg.start.polish_iterations = polish_iterations
+                return msg
             if passes is not None:
                 msg.passes = passes
             if polish_iterations is not None:
                 msg.polish_iterations = polish_iterations
             return msg
 
-        return RequestSet(self.rpc, [fix(item) for item in self.items])
+        items = [[fix(m) for m in item] if self.rpc == "TrackPose" else fix(item) for item in self.items]
+        return RequestSet(self.rpc, items)
 
 
 def _write_varint(out: BinaryIO, value: int) -> None:
@@ -672,7 +677,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     req.add_argument("--passes", type=int, default=None,
                      help="render-and-refine passes per RefinePose(s) request (default: server default)")
     req.add_argument("--polish-iterations", type=int, default=None,
-                     help="classical polish iterations per RefinePose(s) request (default: server default)")
+                     help="classical polish iterations per RefinePose(s) request or TrackPose frame "
+                          "(default: server default)")
     req.add_argument("--objects", default=ServerConfig().objects, help="objects folder the scenes are made from")
     req.add_argument("--scenes", type=int, default=8, help="distinct generated scenes, reused round-robin")
     req.add_argument("--objects-per-request", type=int, default=3, help="objects per RefinePoses request")

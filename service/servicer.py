@@ -82,10 +82,11 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
         # create_server checks 1 <= default_passes <= max_passes
         return convert.count_from(requested, self.limits.default_passes, self.limits.max_passes, "passes")
 
-    def _polish_iterations(self, request: pb.RefinePoseRequest | pb.RefinePosesRequest) -> int:
+    def _polish_iterations(self, request: pb.RefinePoseRequest | pb.RefinePosesRequest | pb.TrackStart,
+                           path: str = "") -> int:
         # create_server checks 0 <= default_polish_iterations <= max_polish_iterations
         return convert.optional_count_from(request, "polish_iterations", self.limits.default_polish_iterations,
-                                           self.limits.max_polish_iterations)
+                                           self.limits.max_polish_iterations, path)
 
     def _check_object(self, catalog: ObjectCatalog, object_id: str, field: str) -> str:
         convert.object_id_from(object_id, field)
@@ -185,7 +186,7 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
                              max_polish_iterations=self.limits.max_polish_iterations)
 
     def TrackPose(self, request_iterator: Iterator[pb.TrackPoseRequest], context) -> Iterator[pb.TrackPoseResponse]:
-        """State per stream: object, camera message, iterations and the last pose."""
+        """State per stream: object, camera message, iterations, polish iterations and the last pose."""
         _, catalog = self._ready()
         state: dict | None = None
         for index, msg in enumerate(request_iterator):
@@ -197,7 +198,8 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
                     raise InvalidArgument("start.initial_pose", "is required")
                 state = {"object_id": start.object_id, "camera": start.camera,
                          "pose": convert.pose_from_proto(start.initial_pose, "start.initial_pose"),
-                         "iterations": self._iterations(start.iterations, self.limits.track_iterations)}
+                         "iterations": self._iterations(start.iterations, self.limits.track_iterations),
+                         "polish": self._polish_iterations(start, "start.polish_iterations")}
                 continue
             if kind != "frame":
                 raise InvalidArgument(f"message[{index}]", "is empty: send a start or a frame")
@@ -207,7 +209,9 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
             pose0 = convert.pose_from_proto(frame.reset_pose, "frame.reset_pose") if frame.HasField("reset_pose") else state["pose"]
             results, timings, n = self._run(context, self._decoder(frame.image, state["camera"]),
                                             [RefineTarget(state["object_id"], pose0)], state["iterations"], False,
-                                            ["frame.reset_pose" if frame.HasField("reset_pose") else "tracked pose"])
+                                            ["frame.reset_pose" if frame.HasField("reset_pose") else "tracked pose"],
+                                            polish_iterations=state["polish"])
             state["pose"] = results[0].pose
             yield pb.TrackPoseResponse(frame_id=frame.frame_id, pose=convert.pose_to_proto(results[0].pose),
-                                       score=results[0].score, timings=timings, iterations_run=n)
+                                       score=results[0].score, timings=timings, iterations_run=n,
+                                       polish_updates=results[0].polish_updates)

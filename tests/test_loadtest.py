@@ -121,6 +121,11 @@ def test_with_passes_sets_polish_iterations_with_presence():
     two = requests.with_passes(2, 1)
     assert [(m.passes, m.polish_iterations) for m in two.items] == [(2, 1), (2, 1)]
     assert requests.with_passes() is requests
+    track = RequestSet("TrackPose", [[pb.TrackPoseRequest(start=pb.TrackStart(object_id="1")),
+                                      pb.TrackPoseRequest(frame=pb.TrackFrame(frame_id=1))]])
+    polished = track.with_passes(polish_iterations=1)
+    assert polished.items[0][0].start.polish_iterations == 1 and not track.items[0][0].start.HasField("polish_iterations")
+    assert polished.items[0][1].frame.frame_id == 1  # frames unchanged
 
 
 def test_corrupt_request_files_are_refused(tmp_path):

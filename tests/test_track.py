@@ -68,10 +68,11 @@ def video(demo_catalog) -> Video:
     return make_video(demo_catalog)
 
 
-def start_message(video: Video, iterations: int = 0, object_id: str = OBJECT_ID) -> pb.TrackPoseRequest:
+def start_message(video: Video, iterations: int = 0, object_id: str = OBJECT_ID,
+                  polish_iterations: int | None = None) -> pb.TrackPoseRequest:
     return pb.TrackPoseRequest(start=pb.TrackStart(object_id=object_id, camera=camera_message(video.K),
                                                    initial_pose=pose_message(video.initial_pose),
-                                                   iterations=iterations))
+                                                   iterations=iterations, polish_iterations=polish_iterations))
 
 
 def frame_message(video: Video, index: int, reset_pose: np.ndarray | None = None) -> pb.TrackPoseRequest:
@@ -129,6 +130,27 @@ def test_tracking_keeps_the_error_low_frame_after_frame(stub, server, video, dem
     after = scrape_metrics(server.metrics_url).value("grpc_server_handled_total", grpc_method="TrackPose",
                                                      grpc_code="OK")
     assert after == before + 1
+
+
+def test_tracking_with_the_polish_follows_closer(stub, video, demo_catalog):
+    """polish_iterations in TrackStart: every frame is polished and the next starts from the
+    polished pose.  On this video (textured, fully visible) the polish must lower the mean error."""
+    def run(polish):
+        requests = [start_message(video, 4, polish_iterations=polish)] + [frame_message(video, i)
+                                                                          for i in range(NUM_FRAMES)]
+        call = stub.TrackPose(iter(requests), timeout=TIMEOUT_S)
+        responses = list(call)
+        assert call.code() == grpc.StatusCode.OK
+        errors = [pose_error(demo_catalog, OBJECT_ID, pose_array(r.pose), gt) for r, gt in zip(responses, video.poses_gt)]
+        return np.array(errors), responses
+
+    plain, plain_responses = run(None)
+    polished, responses = run(1)
+    assert all(r.polish_updates == 0 and r.timings.polish_ms == 0 for r in plain_responses)
+    assert all(r.timings.polish_ms > 0 and r.polish_updates <= 1 for r in responses)
+    summary = f"ADD (mm) N=4 {np.round(1e3 * plain, 1)}, + polish {np.round(1e3 * polished, 1)}"
+    print("\n" + summary)
+    assert polished.mean() < plain.mean(), summary
 
 
 def test_each_frame_is_refined_from_the_previous_result_and_reset_pose_restarts(stub, video):
@@ -191,6 +213,10 @@ def test_a_bad_start_is_refused_with_its_field(stub, video):
     too_many = start_message(video, iterations=10_000)
     err = _refused(stub, [too_many])
     assert err.code() == grpc.StatusCode.INVALID_ARGUMENT and err.details().startswith("iterations")
+
+    too_much_polish = start_message(video, polish_iterations=10_000)
+    err = _refused(stub, [too_much_polish])
+    assert err.code() == grpc.StatusCode.INVALID_ARGUMENT and err.details().startswith("start.polish_iterations")
 
 
 def test_a_bad_frame_is_refused_after_the_good_ones_were_answered(stub, video):

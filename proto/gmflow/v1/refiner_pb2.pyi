@@ -201,16 +201,18 @@ class ListObjectsResponse(_message.Message):
     def __init__(self, objects: _Optional[_Iterable[_Union[ObjectDescription, _Mapping]]] = ...) -> None: ...
 
 class TrackStart(_message.Message):
-    __slots__ = ("object_id", "camera", "initial_pose", "iterations")
+    __slots__ = ("object_id", "camera", "initial_pose", "iterations", "polish_iterations")
     OBJECT_ID_FIELD_NUMBER: _ClassVar[int]
     CAMERA_FIELD_NUMBER: _ClassVar[int]
     INITIAL_POSE_FIELD_NUMBER: _ClassVar[int]
     ITERATIONS_FIELD_NUMBER: _ClassVar[int]
+    POLISH_ITERATIONS_FIELD_NUMBER: _ClassVar[int]
     object_id: str
     camera: CameraIntrinsics
     initial_pose: Pose
     iterations: int
-    def __init__(self, object_id: _Optional[str] = ..., camera: _Optional[_Union[CameraIntrinsics, _Mapping]] = ..., initial_pose: _Optional[_Union[Pose, _Mapping]] = ..., iterations: _Optional[int] = ...) -> None: ...
+    polish_iterations: int
+    def __init__(self, object_id: _Optional[str] = ..., camera: _Optional[_Union[CameraIntrinsics, _Mapping]] = ..., initial_pose: _Optional[_Union[Pose, _Mapping]] = ..., iterations: _Optional[int] = ..., polish_iterations: _Optional[int] = ...) -> None: ...
 
 class TrackFrame(_message.Message):
     __slots__ = ("image", "frame_id", "reset_pose")
@@ -231,18 +233,20 @@ class TrackPoseRequest(_message.Message):
     def __init__(self, start: _Optional[_Union[TrackStart, _Mapping]] = ..., frame: _Optional[_Union[TrackFrame, _Mapping]] = ...) -> None: ...
 
 class TrackPoseResponse(_message.Message):
-    __slots__ = ("frame_id", "pose", "score", "timings", "iterations_run")
+    __slots__ = ("frame_id", "pose", "score", "timings", "iterations_run", "polish_updates")
     FRAME_ID_FIELD_NUMBER: _ClassVar[int]
     POSE_FIELD_NUMBER: _ClassVar[int]
     SCORE_FIELD_NUMBER: _ClassVar[int]
     TIMINGS_FIELD_NUMBER: _ClassVar[int]
     ITERATIONS_RUN_FIELD_NUMBER: _ClassVar[int]
+    POLISH_UPDATES_FIELD_NUMBER: _ClassVar[int]
     frame_id: int
     pose: Pose
     score: float
     timings: StageTimings
     iterations_run: int
-    def __init__(self, frame_id: _Optional[int] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., score: _Optional[float] = ..., timings: _Optional[_Union[StageTimings, _Mapping]] = ..., iterations_run: _Optional[int] = ...) -> None: ...
+    polish_updates: int
+    def __init__(self, frame_id: _Optional[int] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., score: _Optional[float] = ..., timings: _Optional[_Union[StageTimings, _Mapping]] = ..., iterations_run: _Optional[int] = ..., polish_updates: _Optional[int] = ...) -> None: ...
 
 class GetServerInfoRequest(_message.Message):
     __slots__ = ()
