@@ -12,7 +12,7 @@
 # gmflow-small-control, B0 in gmflow-small-nogmc, C0 in gmflow-small-noshape; a missing one is
 # reported as not trained.
 # Needs the dev venv (make venv-dev) and data/synth-v1; the sweep sets under data/sweeps/ are
-# generated on first use.  About 30 minutes on two cores with cached classical results; run it
+# generated on first use.  About 40 minutes on two cores with cached classical results; run it
 # with nothing else on the CPU, since the benchmarks time this machine.
 set -euo pipefail
 
