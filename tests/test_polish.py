@@ -10,14 +10,13 @@ import pytest
 from service import geometry as geo
 from service.errors import DeadlineExceeded
 from service.model import OnnxRefinerModel
-from service.pipeline import RefinementPipeline, RefinementResult, StageTimes
+from service.pipeline import RefinementPipeline, RefinementResult, RefineTarget, StageTimes
+from service.rendering import RendererPool
 from tests.support import make_scenes, pose_error
 
 
 @pytest.fixture(scope="module")
 def pipeline(shipped_model_dir, demo_catalog):
-    from service.rendering import RendererPool  # noqa: PLC0415
-
     model = OnnxRefinerModel(str(shipped_model_dir), intra_op_threads=2)
     renderers = RendererPool(model.spec.input_size, model.spec.input_size)
     pipe = RefinementPipeline(model, demo_catalog, renderers)
@@ -82,8 +81,6 @@ def test_the_polish_stops_when_the_check_raises(pipeline, scenes):
 
 def test_refine_runs_the_polish_after_the_passes(pipeline, scenes):
     scene = scenes[1]
-    from service.pipeline import RefineTarget  # noqa: PLC0415
-
     target = [RefineTarget(scene.object_ids[0], scene.poses_init[0])]
     plain, _, _ = pipeline.refine(scene.image, scene.K, target, 2, return_trace=True, passes=2)
     polished, times, _ = pipeline.refine(scene.image, scene.K, target, 2, return_trace=True, passes=2,
