@@ -3,14 +3,23 @@
 Bounds (stated here, reported in the README): resident memory grows by less than
 ``RSS_GROWTH_BOUND_MB`` between the end of warm-up and the end of the run; GL renderers never
 exceed two per RPC thread (the refinement's and the polish's, one each per thread at most); the mesh cache loads each
-mesh once and stays within its budget; the server-side median latency of the last 20 % of
-calls is within ``DRIFT_FACTOR`` of the first 20 %."""
+mesh once and stays within its budget; the server-side latency of one fixed request, probed
+alone before and after the mixed load, grows by less than ``DRIFT_FACTOR`` once the machine's own
+speed change is divided out.
+
+Why probes and not the latencies inside the run: with two clients on two cores, each call's
+latency depends on which other call it shares the cores with, and that pairing drifts with the
+cycle's phase. The early and late fifths of the run differed by 0.3x-2.4x on unchanged code, which
+says nothing about the server. A probe runs alone, so a per-request cost that grows with the
+number of requests served (a leak scanned on every call, a cache reloaded) shows in it, and a
+slower VM hour is measured by the client-side CPU reference and divided out."""
 
 from __future__ import annotations
 
 import itertools
 import statistics
 import threading
+import time
 
 import grpc
 import numpy as np
@@ -32,6 +41,28 @@ WORKERS, QUEUE = 2, 8
 RSS_GROWTH_BOUND_MB = 50.0
 DRIFT_FACTOR = 2.0
 TIMEOUT_S = 30.0
+PROBE_WARMUP, PROBE_CALLS = 5, 30
+
+
+def cpu_reference_ms() -> float:
+    """Best of twelve runs of a fixed single-thread numpy workload (elementwise, so no BLAS thread
+    pool) in this client process: how fast the machine is right now, whatever the server's state."""
+    x = np.random.default_rng(0).standard_normal(1 << 18).astype(np.float32)
+    best = float("inf")
+    for _ in range(12):
+        t0 = time.perf_counter()
+        y = x
+        for _ in range(10):
+            y = np.tanh(y * 1.01 + 0.1)
+        best = min(best, (time.perf_counter() - t0) * 1e3)
+    return best
+
+
+def probe_latency_ms(stub, request) -> float:
+    """Median server-side total of one request sent alone, ``PROBE_CALLS`` times in a row."""
+    for _ in range(PROBE_WARMUP):
+        stub.RefinePose(request, timeout=TIMEOUT_S)
+    return statistics.median(stub.RefinePose(request, timeout=TIMEOUT_S).timings.total_ms for _ in range(PROBE_CALLS))
 
 
 @pytest.fixture(scope="module")
@@ -60,9 +91,11 @@ def test_soak(shipped_model_dir, workload):
     with ServerProcess(model=shipped_model_dir, workers=WORKERS, queue_size=QUEUE) as server:
         with server.channel() as channel:
             stub = pb_grpc.PoseRefinerStub(channel)
+            probe = workload[0][1]
+            reference_before, probe_before = cpu_reference_ms(), probe_latency_ms(stub, probe)
             order = itertools.cycle(range(len(workload)))
             lock = threading.Lock()
-            latencies_ms: list[float] = []  # server-side total of RefinePose calls, in send order
+            latencies_ms: list[float] = []  # server-side total of RefinePose calls under load
             failures: list[str] = []
             samples: dict[int, tuple[int, float, float]] = {}  # done -> (rss, renderers, cache bytes)
             done = [0]
@@ -112,6 +145,7 @@ def test_soak(shipped_model_dir, workload):
             for t in threads:
                 t.join()
             sample(TOTAL_REQUESTS + 1)  # after the last call
+            probe_after, reference_after = probe_latency_ms(stub, probe), cpu_reference_ms()
             metrics = scrape_metrics(server.metrics_url)
             health = server.health()
 
@@ -136,9 +170,11 @@ def test_soak(shipped_model_dir, workload):
     assert cache_end == cache_warm
     assert metrics.value("gmflow_requests_in_flight") == 0 and metrics.value("gmflow_requests_queued") == 0
 
-    steady = latencies_ms[WARMUP_REQUESTS * len(latencies_ms) // TOTAL_REQUESTS:]
-    fifth = len(steady) // 5
-    first, last = statistics.median(steady[:fifth]), statistics.median(steady[-fifth:])
-    print(f"server-side median latency: first 20 % {first:.1f} ms, last 20 % {last:.1f} ms")
-    assert last < DRIFT_FACTOR * first, f"latency drifted from {first:.1f} ms to {last:.1f} ms"
-    assert np.isfinite(latencies_ms).all()
+    assert np.isfinite(latencies_ms).all() and len(latencies_ms) > TOTAL_REQUESTS // 2
+
+    machine = reference_after / reference_before  # > 1: the VM got slower during the run
+    drift = (probe_after / probe_before) / machine
+    print(f"probe latency alone: {probe_before:.1f} ms before, {probe_after:.1f} ms after; CPU reference "
+          f"{reference_before:.1f} -> {reference_after:.1f} ms; drift with the machine's change divided out "
+          f"{drift:.2f}x; under load median {statistics.median(latencies_ms):.1f} ms")
+    assert drift < DRIFT_FACTOR, f"probe latency drifted {drift:.2f}x ({probe_before:.1f} -> {probe_after:.1f} ms)"
