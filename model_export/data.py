@@ -66,6 +66,11 @@ class ShardDataset:
     def __len__(self) -> int:
         return int(self._starts[-1])
 
+    @property
+    def crop_size(self) -> int | None:
+        """The side of the samples' crops (None before the first shard is loaded)."""
+        return int(self._chunks[0]["target"].shape[1]) if self._chunks else None
+
     def column(self, key: str) -> np.ndarray:
         """One key of every sample, in load order (a copy)."""
         return np.concatenate([c[key] for c in self._chunks])

@@ -32,6 +32,7 @@ class TrainConfig:
     val: str = ""  # shard folder for the periodic validation (e.g. synth-v1); empty = none
     out: str = "runs/gmflow-small"
     variant: str = "gmflow-small"
+    input_size: int = 0  # crop side in pixels; 0 = the variant's (the shards must have been rendered at it)
     use_gmc: bool = True
     shape_constraint: bool = True
     steps: int = 8000
@@ -57,12 +58,33 @@ class TrainConfig:
 
 
 def model_config(tc: TrainConfig) -> GMFlowConfig:
-    return VARIANTS[tc.variant](use_gmc=tc.use_gmc, shape_constraint=tc.shape_constraint)
+    size = {"input_size": tc.input_size} if tc.input_size else {}
+    return VARIANTS[tc.variant](use_gmc=tc.use_gmc, shape_constraint=tc.shape_constraint, **size)
 
 
 def load_checkpoint(path: str | Path, map_location: str = "cpu") -> dict:
     """Checkpoints are plain tensors and dicts: never unpickle arbitrary objects."""
     return torch.load(path, map_location=map_location, weights_only=True)
+
+
+# The pose head's Linear over the flattened (channels, grid, grid) output of its strided convs.
+POSE_HEAD_GRID_WEIGHT = "step.pose_head.fc.1.weight"
+
+
+def resize_grid_weight(weight: torch.Tensor, channels: int, in_features: int) -> torch.Tensor:
+    """A Linear weight (out, channels * s * s) over a flattened (channels, s, s) grid, resampled
+    to (out, in_features = channels * t * t).  The grid is resized bilinearly and scaled by
+    (s / t)^2, so an input that is the same in every cell gives the same output as before (the
+    layer then averages the cells instead of summing them at a new count)."""
+    out = weight.shape[0]
+    s = round((weight.shape[1] // channels) ** 0.5)
+    t = round((in_features // channels) ** 0.5)
+    if channels * s * s != weight.shape[1] or channels * t * t != in_features:
+        raise ValueError(f"init weights: {POSE_HEAD_GRID_WEIGHT} of shape {tuple(weight.shape)} is not over a "
+                         f"square grid of {channels} channels, or {in_features} inputs are not")
+    grid = weight.reshape(out, channels, s, s)
+    resized = torch.nn.functional.interpolate(grid, size=(t, t), mode="bilinear", align_corners=False)
+    return (resized * (s / t) ** 2).reshape(out, in_features).contiguous()
 
 
 def load_initial_weights(model: torch.nn.Module, source: dict[str, torch.Tensor]) -> dict[str, list[str]]:
@@ -76,7 +98,7 @@ def load_initial_weights(model: torch.nn.Module, source: dict[str, torch.Tensor]
     reported.  Any other mismatch is an error naming the tensor.
     """
     target = model.state_dict()
-    report: dict[str, list[str]] = {"copied": [], "sliced": [], "dropped": [], "fresh": []}
+    report: dict[str, list[str]] = {"copied": [], "sliced": [], "resized": [], "dropped": [], "fresh": []}
     merged = {}
     for key, tensor in target.items():
         if key not in source:
@@ -90,6 +112,9 @@ def load_initial_weights(model: torch.nn.Module, source: dict[str, torch.Tensor]
               and src.shape[1] > tensor.shape[1]):
             merged[key] = src[:, :tensor.shape[1]].clone()
             report["sliced"].append(key)
+        elif key == POSE_HEAD_GRID_WEIGHT and src.ndim == 2 and src.shape[0] == tensor.shape[0]:
+            merged[key] = resize_grid_weight(src, model.cfg.pose_head_widths[2], tensor.shape[1])
+            report["resized"].append(key)
         else:
             raise ValueError(f"init weights: {key} has shape {tuple(src.shape)} in the source, "
                              f"{tuple(tensor.shape)} in the model")
@@ -185,6 +210,10 @@ def train(tc: TrainConfig) -> Path:
     train_model = torch.nn.parallel.DistributedDataParallel(model) if distributed else model
     data = ShardDataset(tc.data)
     val = ShardDataset(Path(tc.val), max_samples=tc.val_samples) if tc.val else None
+    for name, dataset in (("--data", data), ("--val", val)):
+        if dataset is not None and dataset.crop_size not in (None, cfg.input_size):
+            raise ValueError(f"{name}: the shards hold {dataset.crop_size}-pixel crops but the model takes "
+                             f"{cfg.input_size} (render them with --crop-size {cfg.input_size}, or pass --input-size)")
     rng = np.random.default_rng([tc.seed, rank, step])
     gen = torch.Generator().manual_seed(tc.seed * 1000 + step + rank)
     log_path = out / "metrics.csv"

@@ -13,7 +13,7 @@ import torch.nn.functional as F
 from model_export import network as net
 from model_export import torch_geometry as tg
 from model_export.losses import sequence_loss
-from model_export.train import load_initial_weights
+from model_export.train import POSE_HEAD_GRID_WEIGHT, load_initial_weights, resize_grid_weight
 
 BATCH = 2
 
@@ -294,6 +294,43 @@ def test_initial_weights_of_another_size_are_refused_by_name(cfg):
         load_initial_weights(net.build_model(cfg), small.state_dict())
 
 
+def test_weights_from_a_smaller_crop_resample_only_the_pose_head_grid(cfg):
+    """Fine-tuning at a larger crop: every tensor is copied except the pose head's first FC,
+    whose (channels, cells, cells) input grows with the crop; resampled, it answers an input
+    that is the same in every cell exactly as before."""
+    torch.manual_seed(13)
+    small = net.build_model(cfg)
+    large = net.build_model(net.gmflow_tiny(input_size=2 * cfg.input_size))
+    report = load_initial_weights(large, small.state_dict())
+    assert report["resized"] == [POSE_HEAD_GRID_WEIGHT]
+    assert not report["fresh"] and not report["dropped"] and not report["sliced"]
+    large_state, small_state = large.state_dict(), small.state_dict()
+    for key in report["copied"]:
+        torch.testing.assert_close(large_state[key], small_state[key], atol=0, rtol=0)
+    channels = cfg.pose_head_widths[2]
+    cells_small = round((small.step.pose_head.fc[1].in_features // channels) ** 0.5)
+    cells_large = round((large.step.pose_head.fc[1].in_features // channels) ** 0.5)
+    assert cells_large > cells_small
+    per_channel = torch.randn(1, channels, 1, 1)
+    with torch.no_grad():
+        a = small.step.pose_head.fc(per_channel.expand(1, channels, cells_small, cells_small))
+        b = large.step.pose_head.fc(per_channel.expand(1, channels, cells_large, cells_large))
+    torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+
+
+def test_resized_grid_weight_keeps_the_response_to_a_uniform_grid_from_two_to_three_cells():
+    torch.manual_seed(14)
+    channels = 5
+    weight = torch.randn(7, channels * 2 * 2)
+    resized = resize_grid_weight(weight, channels, channels * 3 * 3)
+    assert resized.shape == (7, channels * 9)
+    per_channel = torch.randn(channels)
+    uniform = lambda cells: per_channel[:, None, None].expand(channels, cells, cells).reshape(-1)  # noqa: E731
+    torch.testing.assert_close(resized @ uniform(3), weight @ uniform(2), atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="square grid"):
+        resize_grid_weight(weight, channels, channels * 7)
+
+
 # ----------------------------------------------------------------------------- training
 
 
@@ -345,6 +382,19 @@ def test_gmc_global_vector_is_a_convex_combination_of_unit_rows(cfg, coarse):
     flat = c.reshape(BATCH, cfg.gmc_dim, -1)
     assert (g <= flat.max(dim=-1).values + 1e-6).all() and (g >= flat.min(dim=-1).values - 1e-6).all()
     assert torch.allclose(F.normalize(c, dim=1), c, atol=1e-6)  # C rows are unit vectors
+
+
+def test_training_refuses_shards_rendered_at_another_crop_size(cfg, tmp_path):
+    from model_export.synth import SynthConfig, write_shard
+    from model_export.train import TrainConfig, train
+
+    shards = tmp_path / "shards"
+    shards.mkdir()
+    write_shard((SynthConfig(crop_size=cfg.input_size, num_shapes=2), 5, 0, 1, str(shards), False))
+    wrong = TrainConfig(data=str(shards), out=str(tmp_path / "run"), variant="gmflow-tiny", steps=1,
+                        input_size=2 * cfg.input_size)
+    with pytest.raises(ValueError, match=rf"--data: the shards hold {cfg.input_size}-pixel crops"):
+        train(wrong)
 
 
 def test_sequence_loss_trains_towards_the_symmetric_copy_nearest_the_initial_pose(cfg, tiny_batch):
