@@ -1,0 +1,48 @@
+"""The second shipped model, ``models/gmflow-small-192`` (the same network at 192² crops),
+served end to end: a real ``gmflow serve --model models/gmflow-small-192`` subprocess, real
+renders of generated scenes, over a real channel.  The default model's suite runs against
+``models/gmflow-small``; this keeps the opt-in one working too."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from gmflow.v1 import refiner_pb2 as pb
+from gmflow.v1 import refiner_pb2_grpc as pb_grpc
+from service.client import pose_array
+from tests.support import REPO_ROOT, ServerProcess, make_scenes, pose_error, refine_request
+
+MODEL = REPO_ROOT / "models" / "gmflow-small-192"
+NUM_SCENES = 12
+TIMEOUT_S = 30.0
+MIN_GAIN_M = 1e-4
+
+
+@pytest.fixture(scope="module")
+def stub():
+    with ServerProcess(model=MODEL, workers=2) as proc, proc.channel() as channel:
+        yield pb_grpc.PoseRefinerStub(channel)
+
+
+def test_the_192_model_serves_at_its_own_crop_size(stub):
+    manifest = json.loads((MODEL / "manifest.json").read_text())
+    info = stub.GetServerInfo(pb.GetServerInfoRequest(), timeout=TIMEOUT_S)
+    assert manifest["input_size"] == info.input_size == 192
+    assert info.model == manifest["name"] == "gmflow-small-192"
+
+
+def test_the_192_model_reduces_add_on_most_scenes(stub, demo_catalog):
+    scenes = make_scenes(demo_catalog, NUM_SCENES, seed=300)
+    before, after = [], []
+    for scene in scenes:
+        resp = stub.RefinePose(refine_request(scene), timeout=TIMEOUT_S)
+        object_id, gt = scene.object_ids[0], scene.poses_gt[0]
+        before.append(pose_error(demo_catalog, object_id, scene.poses_init[0], gt))
+        after.append(pose_error(demo_catalog, object_id, pose_array(resp.pose), gt))
+    improved = int(np.sum(np.array(after) < np.array(before) - MIN_GAIN_M))
+    summary = f"ADD(-S) mm before {np.round(1e3 * np.array(before), 1)}, after {np.round(1e3 * np.array(after), 1)}"
+    assert improved >= 0.8 * len(scenes), f"only {improved}/{len(scenes)} improved; {summary}"
+    assert np.median(after) < np.median(before), summary
