@@ -4,6 +4,7 @@ BOP AR with VSD from the stored scene depth, the results CSV and the per-sample 
 from __future__ import annotations
 
 import csv
+import json
 from dataclasses import replace
 
 import numpy as np
@@ -20,8 +21,10 @@ SAMPLES = 4
 
 @pytest.fixture(scope="module")
 def tiny_set(tmp_path_factory):
+    """Crops at the tested model's input size (the shipped 128², or GMFLOW_TEST_MODEL's)."""
     folder = tmp_path_factory.mktemp("synth-v1-tiny")
-    write_shard((replace(synth_v1_config(), num_shapes=3), 2024, 0, SAMPLES, str(folder), True))
+    size = json.loads((model_dir() / "manifest.json").read_text())["input_size"]
+    write_shard((replace(synth_v1_config(), num_shapes=3, crop_size=size), 2024, 0, SAMPLES, str(folder), True))
     return folder
 
 
