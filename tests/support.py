@@ -219,6 +219,20 @@ def pose_error(catalog, object_id: str, pose: np.ndarray, pose_gt: np.ndarray) -
     return add_or_adds(pose, pose_gt, obj.points, obj.info.symmetric)
 
 
+def refine_errors(stub, catalog, scenes, timeout: float) -> tuple[np.ndarray, np.ndarray]:
+    """RefinePose on the first object of every scene: ADD(-S) in metres of the initial and of
+    the refined poses, one entry per scene."""
+    from service.client import pose_array  # noqa: PLC0415
+
+    before, after = [], []
+    for scene in scenes:
+        resp = stub.RefinePose(refine_request(scene), timeout=timeout)
+        object_id, gt = scene.object_ids[0], scene.poses_gt[0]
+        before.append(pose_error(catalog, object_id, scene.poses_init[0], gt))
+        after.append(pose_error(catalog, object_id, pose_array(resp.pose), gt))
+    return np.array(before), np.array(after)
+
+
 # ----------------------------------------------------------------------------- metrics
 
 

@@ -12,8 +12,7 @@ import pytest
 
 from gmflow.v1 import refiner_pb2 as pb
 from gmflow.v1 import refiner_pb2_grpc as pb_grpc
-from service.client import pose_array
-from tests.support import REPO_ROOT, ServerProcess, make_scenes, pose_error, refine_request
+from tests.support import REPO_ROOT, ServerProcess, make_scenes, refine_errors
 
 MODEL = REPO_ROOT / "models" / "gmflow-small-192"
 NUM_SCENES = 12
@@ -36,13 +35,8 @@ def test_the_192_model_serves_at_its_own_crop_size(stub):
 
 def test_the_192_model_reduces_add_on_most_scenes(stub, demo_catalog):
     scenes = make_scenes(demo_catalog, NUM_SCENES, seed=300)
-    before, after = [], []
-    for scene in scenes:
-        resp = stub.RefinePose(refine_request(scene), timeout=TIMEOUT_S)
-        object_id, gt = scene.object_ids[0], scene.poses_gt[0]
-        before.append(pose_error(demo_catalog, object_id, scene.poses_init[0], gt))
-        after.append(pose_error(demo_catalog, object_id, pose_array(resp.pose), gt))
-    improved = int(np.sum(np.array(after) < np.array(before) - MIN_GAIN_M))
-    summary = f"ADD(-S) mm before {np.round(1e3 * np.array(before), 1)}, after {np.round(1e3 * np.array(after), 1)}"
+    before, after = refine_errors(stub, demo_catalog, scenes, TIMEOUT_S)
+    improved = int(np.sum(after < before - MIN_GAIN_M))
+    summary = f"ADD(-S) mm before {np.round(1e3 * before, 1)}, after {np.round(1e3 * after, 1)}"
     assert improved >= 0.8 * len(scenes), f"only {improved}/{len(scenes)} improved; {summary}"
     assert np.median(after) < np.median(before), summary

@@ -13,7 +13,7 @@ from gmflow.v1 import refiner_pb2 as pb
 from gmflow.v1 import refiner_pb2_grpc as pb_grpc
 from service import __version__
 from service.client import camera_message, image_message, pose_array, pose_message
-from tests.support import encode_image, make_scenes, pose_error, refine_request
+from tests.support import encode_image, make_scenes, pose_error, refine_errors, refine_request
 
 NUM_SCENES = 20
 TIMEOUT_S = 30.0
@@ -45,16 +45,9 @@ def manifest(shipped_model_dir) -> dict:
 
 def test_refinement_reduces_add_on_most_scenes(stub, scenes, demo_catalog):
     """The product claim: refined poses are closer to the truth than the initial ones."""
-    improved, before, after, total = 0, [], [], len(scenes)
-    for scene in scenes:
-        resp = stub.RefinePose(refine_request(scene), timeout=TIMEOUT_S)
-        object_id, gt = scene.object_ids[0], scene.poses_gt[0]
-        err0 = pose_error(demo_catalog, object_id, scene.poses_init[0], gt)
-        err1 = pose_error(demo_catalog, object_id, pose_array(resp.pose), gt)
-        before.append(err0)
-        after.append(err1)
-        improved += err1 < err0 - MIN_GAIN_M
-    summary = f"ADD(-S) mm before {np.round(1e3 * np.array(before), 1)}, after {np.round(1e3 * np.array(after), 1)}"
+    before, after = refine_errors(stub, demo_catalog, scenes, TIMEOUT_S)
+    improved, total = int(np.sum(after < before - MIN_GAIN_M)), len(scenes)
+    summary = f"ADD(-S) mm before {np.round(1e3 * before, 1)}, after {np.round(1e3 * after, 1)}"
     print(f"\n{improved}/{total} improved; {summary}")
     assert improved >= 0.8 * total, f"only {improved}/{total} improved; {summary}"
     assert np.median(after) < np.median(before), summary
