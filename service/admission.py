@@ -7,7 +7,7 @@ from __future__ import annotations
 import threading
 import time
 from contextlib import contextmanager
-from typing import Iterator
+from typing import Callable, Iterator
 
 from service.errors import DeadlineExceeded, Overloaded, ShuttingDown
 
@@ -63,3 +63,34 @@ class AdmissionController:
                     return False
                 self._cv.wait(remaining)
         return True
+
+
+class StreamSlots:
+    """At most ``limit`` TrackPose streams open at once; one more is refused (Overloaded).
+
+    A stream holds one of the server's RPC threads for as long as it is open, idle between
+    frames included, so without this bound enough open streams would take every thread and
+    leave none for health checks: a liveness probe would fail under tracking load.  Frames
+    still pass the AdmissionController one by one, like unary calls."""
+
+    def __init__(self, limit: int) -> None:
+        self.limit = limit
+        self._lock = threading.Lock()
+        self.open = 0
+
+    def acquire(self) -> Callable[[], None]:
+        """Take a slot; returns its release function, safe to call more than once."""
+        with self._lock:
+            if self.open >= self.limit:
+                raise Overloaded(f"{self.open} TrackPose streams already open (--max-streams {self.limit}); "
+                                 "retry later or elsewhere")
+            self.open += 1
+        released = threading.Event()
+
+        def release() -> None:
+            with self._lock:
+                if not released.is_set():
+                    released.set()
+                    self.open -= 1
+
+        return release

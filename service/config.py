@@ -30,6 +30,9 @@ class ServerConfig:
     metrics_port: int = 9090  # Prometheus /metrics; -1 = off, 0 = pick a free port
     workers: int = 2  # requests computed concurrently (one renderer + ORT run each)
     queue_size: int = 8  # admitted requests waiting for a worker; beyond: RESOURCE_EXHAUSTED
+    # TrackPose streams open at once; beyond: RESOURCE_EXHAUSTED.  Each open stream holds an RPC
+    # thread, so the bound keeps threads free for unary calls and health checks.
+    max_streams: int = 16
     default_iterations: int = 0  # 0 = the model manifest's default
     max_iterations: int = 16
     # TrackPose's default when TrackStart.iterations is 0.  Each frame starts from the previous

@@ -18,7 +18,7 @@ from grpc_reflection.v1alpha import reflection
 
 from gmflow.v1 import refiner_pb2, refiner_pb2_grpc
 from service import logs
-from service.admission import AdmissionController
+from service.admission import AdmissionController, StreamSlots
 from service.catalog import ObjectCatalog
 from service.classical import polish_config
 from service.config import ServerConfig
@@ -124,14 +124,19 @@ def create_server(cfg: ServerConfig, load_in_background: bool = True) -> ServerH
     if not 0 <= cfg.default_polish_iterations <= cfg.max_polish_iterations:
         raise ValueError(f"--default-polish-iterations {cfg.default_polish_iterations} must be in "
                          f"0..--max-polish-iterations ({cfg.max_polish_iterations})")
+    if cfg.max_streams < 0:
+        raise ValueError(f"--max-streams {cfg.max_streams} must be >= 0 (0: TrackPose refused)")
     telemetry = Telemetry()
     admission = AdmissionController(cfg.workers, cfg.queue_size)
     limits = Limits(cfg.default_iterations, cfg.max_iterations, cfg.max_image_pixels, cfg.max_objects_per_request,
                     track_iterations=cfg.track_iterations, default_passes=cfg.default_passes,
                     max_passes=cfg.max_passes, default_polish_iterations=cfg.default_polish_iterations,
                     max_polish_iterations=cfg.max_polish_iterations)
-    servicer = PoseRefinerServicer(limits, admission, telemetry)
-    capacity = cfg.workers + cfg.queue_size
+    streams = StreamSlots(cfg.max_streams)
+    servicer = PoseRefinerServicer(limits, admission, telemetry, streams)
+    # Threads for the admitted unary calls, the open streams and a reserve (EXTRA_THREADS) for
+    # health checks and calls being refused; gRPC refuses anything past it.
+    capacity = cfg.workers + cfg.queue_size + cfg.max_streams
     max_bytes = cfg.max_message_mb * 2**20
     server = grpc.server(
         futures.ThreadPoolExecutor(max_workers=capacity + EXTRA_THREADS, thread_name_prefix="rpc"),
@@ -155,7 +160,8 @@ def create_server(cfg: ServerConfig, load_in_background: bool = True) -> ServerH
     handle = ServerHandle(server=server, port=port, config=cfg, servicer=servicer, health=health_servicer,
                           admission=admission, telemetry=telemetry)
     telemetry.attach_live(lambda: {
-        "in_flight": admission.active, "queued": admission.waiting, "ready": float(handle.ready.is_set()),
+        "in_flight": admission.active, "queued": admission.waiting, "streams_open": streams.open,
+        "ready": float(handle.ready.is_set()),
         "cache_bytes": servicer.catalog.cached_bytes if servicer.catalog else 0,
         "cache_hits": servicer.catalog.hits if servicer.catalog else 0,
         "cache_misses": servicer.catalog.misses if servicer.catalog else 0,

@@ -16,7 +16,7 @@ import numpy as np
 from gmflow.v1 import refiner_pb2 as pb
 from gmflow.v1 import refiner_pb2_grpc as pb_grpc
 from service import __version__, convert
-from service.admission import AdmissionController
+from service.admission import AdmissionController, StreamSlots
 from service.catalog import ObjectCatalog
 from service.errors import Cancelled, DeadlineExceeded, InvalidArgument, ShuttingDown
 from service.pipeline import RefinementPipeline, RefineTarget, StageTimes
@@ -37,9 +37,11 @@ class Limits:
 
 
 class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
-    def __init__(self, limits: Limits, admission: AdmissionController, telemetry: Telemetry) -> None:
+    def __init__(self, limits: Limits, admission: AdmissionController, telemetry: Telemetry,
+                 streams: StreamSlots) -> None:
         self.limits = limits
         self.admission = admission
+        self.streams = streams
         self.telemetry = telemetry
         self.pipeline: RefinementPipeline | None = None  # set once the model is loaded
         self.catalog: ObjectCatalog | None = None
@@ -183,11 +185,23 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
                              default_track_iterations=self._default_iterations(self.limits.track_iterations),
                              default_passes=self.limits.default_passes, max_passes=self.limits.max_passes,
                              default_polish_iterations=self.limits.default_polish_iterations,
-                             max_polish_iterations=self.limits.max_polish_iterations)
+                             max_polish_iterations=self.limits.max_polish_iterations,
+                             max_streams=self.streams.limit)
 
     def TrackPose(self, request_iterator: Iterator[pb.TrackPoseRequest], context) -> Iterator[pb.TrackPoseResponse]:
         """State per stream: object, camera message, iterations, polish iterations and the last pose."""
         _, catalog = self._ready()
+        release = self.streams.acquire()
+        # Released when the generator ends or is closed, and by gRPC's callback when the call
+        # terminates without the generator being resumed (client cancelled while idle).
+        context.add_callback(release)
+        try:
+            yield from self._track(request_iterator, context, catalog)
+        finally:
+            release()
+
+    def _track(self, request_iterator: Iterator[pb.TrackPoseRequest], context,
+               catalog: ObjectCatalog) -> Iterator[pb.TrackPoseResponse]:
         state: dict | None = None
         for index, msg in enumerate(request_iterator):
             kind = msg.WhichOneof("message")

@@ -23,6 +23,8 @@ class _LiveGauges:
         values = self._read()
         yield GaugeMetricFamily("gmflow_requests_in_flight", "Requests computing now", value=values.get("in_flight", 0))
         yield GaugeMetricFamily("gmflow_requests_queued", "Admitted requests waiting for a worker", value=values.get("queued", 0))
+        yield GaugeMetricFamily("gmflow_track_streams_open", "TrackPose streams open now (bounded by --max-streams)",
+                                value=values.get("streams_open", 0))
         yield GaugeMetricFamily("gmflow_ready", "1 when the model is loaded and warmed up", value=values.get("ready", 0))
         yield GaugeMetricFamily("gmflow_mesh_cache_bytes", "Bytes held by the object mesh cache", value=values.get("cache_bytes", 0))
         yield GaugeMetricFamily("gmflow_renderers", "GL renderers (one per worker thread that rendered, and one per thread that polished)", value=values.get("renderers", 0))

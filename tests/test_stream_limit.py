@@ -1,0 +1,116 @@
+"""Open TrackPose streams are bounded (``--max-streams``).
+
+A stream holds one of the server's RPC threads for as long as it is open, idle between frames
+included.  Unbounded, a handful of idle tracking clients took every thread: health checks and
+every other call were refused by gRPC itself ("Concurrent RPC limit exceeded"), so a liveness
+probe would restart the pod under tracking load.  Now the stream past the limit is refused
+with RESOURCE_EXHAUSTED naming the flag, and the server keeps answering everything else."""
+
+from __future__ import annotations
+
+import queue
+
+import grpc
+import pytest
+from grpc_health.v1 import health_pb2
+
+from gmflow.v1 import refiner_pb2 as pb
+from gmflow.v1 import refiner_pb2_grpc as pb_grpc
+from service.client import camera_message, image_message, pose_message
+from tests.support import ServerProcess, make_scenes, refine_request, scrape_metrics, wait_until
+
+MAX_STREAMS = 2
+WORKERS, QUEUE = 1, 1
+# More streams than the server has RPC threads (workers + queue + streams + its reserve of 8),
+# so this flood would have taken every thread before the bound.
+FLOOD = 16
+TIMEOUT_S = 60.0
+
+
+class OpenStream:
+    """A TrackPose call fed from a queue: it stays open, idle, until ``close``."""
+
+    def __init__(self, stub, scene) -> None:
+        self.scene = scene
+        self.requests: queue.Queue = queue.Queue()
+        self.requests.put(pb.TrackPoseRequest(start=pb.TrackStart(
+            object_id=scene.object_ids[0], camera=camera_message(scene.K),
+            initial_pose=pose_message(scene.poses_init[0]), iterations=2)))
+        self.call = stub.TrackPose(iter(self.requests.get, None), timeout=TIMEOUT_S)
+
+    def track_one_frame(self, frame_id: int) -> pb.TrackPoseResponse:
+        self.requests.put(pb.TrackPoseRequest(frame=pb.TrackFrame(image=image_message(self.scene.image),
+                                                                  frame_id=frame_id)))
+        return next(self.call)
+
+    def close(self) -> None:
+        self.requests.put(None)
+
+
+@pytest.fixture(scope="module")
+def server():
+    with ServerProcess("--max-streams", str(MAX_STREAMS), workers=WORKERS, queue_size=QUEUE) as proc:
+        yield proc
+
+
+@pytest.fixture(scope="module")
+def scene(demo_catalog):
+    return make_scenes(demo_catalog, 1, seed=41)[0]
+
+
+def streams_open(server: ServerProcess) -> float:
+    return scrape_metrics(server.metrics_url).value("gmflow_track_streams_open")
+
+
+def test_streams_past_the_limit_are_refused_and_everything_else_is_still_answered(server, scene):
+    with server.channel() as channel:
+        stub = pb_grpc.PoseRefinerStub(channel)
+        assert stub.GetServerInfo(pb.GetServerInfoRequest(), timeout=TIMEOUT_S).max_streams == MAX_STREAMS
+        held = [OpenStream(stub, scene) for _ in range(MAX_STREAMS)]
+        try:
+            first = held[0].track_one_frame(1)  # the stream is up and tracking
+            assert first.frame_id == 1
+            wait_until(lambda: streams_open(server) == MAX_STREAMS, 10.0, "both streams counted")
+            flood = [OpenStream(stub, scene) for _ in range(FLOOD)]
+            for extra in flood:
+                with pytest.raises(grpc.RpcError) as err:
+                    next(extra.call)
+                assert err.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+                assert f"--max-streams {MAX_STREAMS}" in err.value.details()
+                extra.close()
+            # With the streams still open: health, unary calls and the open streams' frames.
+            assert server.health() == health_pb2.HealthCheckResponse.SERVING
+            assert stub.ListObjects(pb.ListObjectsRequest(), timeout=TIMEOUT_S).objects
+            assert stub.RefinePose(refine_request(scene), timeout=TIMEOUT_S).iterations_run > 0
+            assert held[1].track_one_frame(2).frame_id == 2
+            assert streams_open(server) == MAX_STREAMS
+        finally:
+            for stream in held:
+                stream.close()
+        for stream in held:
+            assert list(stream.call) == []  # ended cleanly, OK
+        wait_until(lambda: streams_open(server) == 0, 10.0, "the closed streams released")
+        again = OpenStream(stub, scene)  # a slot freed is a slot reusable
+        try:
+            assert again.track_one_frame(3).frame_id == 3
+        finally:
+            again.close()
+        assert list(again.call) == []
+
+
+def test_a_stream_cancelled_while_idle_gives_its_slot_back(server, scene):
+    with server.channel() as channel:
+        stub = pb_grpc.PoseRefinerStub(channel)
+        wait_until(lambda: streams_open(server) == 0, 10.0, "no stream left from before")
+        streams = [OpenStream(stub, scene) for _ in range(MAX_STREAMS)]
+        streams[0].track_one_frame(1)
+        wait_until(lambda: streams_open(server) == MAX_STREAMS, 10.0, "both streams counted")
+        for stream in streams:
+            stream.call.cancel()  # idle: the server's generator is not running when it goes
+        wait_until(lambda: streams_open(server) == 0, 10.0, "cancelled streams released")
+        replacement = OpenStream(stub, scene)
+        try:
+            assert replacement.track_one_frame(2).frame_id == 2
+        finally:
+            replacement.close()
+        assert list(replacement.call) == []
