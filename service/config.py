@@ -46,6 +46,12 @@ class ServerConfig:
     # unset (0 = off): DIS flow + PnP at 256 px, sharper depth on well-visible objects (README).
     default_polish_iterations: int = 0
     max_polish_iterations: int = 3
+    # HTTP/2 keepalive: the server pings a connection idle this long and closes it when the
+    # ping is not answered within keepalive_timeout_s.  That is how a peer that vanished
+    # without closing its TCP connection (power cut, cable pulled) gives back its open
+    # TrackPose stream; 0 = off.
+    keepalive_s: float = 60.0
+    keepalive_timeout_s: float = 20.0
     max_message_mb: int = 16  # gRPC receive limit; bigger messages are refused before decoding
     max_image_pixels: int = 4096 * 4096
     max_objects_per_request: int = 16

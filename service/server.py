@@ -35,6 +35,7 @@ SERVICE_NAME = refiner_pb2.DESCRIPTOR.services_by_name["PoseRefiner"].full_name
 EXTRA_THREADS = 8  # beyond workers + queue: health checks, ListObjects, reflection stay answerable
 
 
+MIN_CLIENT_PING_INTERVAL_MS = 10_000  # a client pinging more often than this gets ping strikes
 SHUTDOWN_LINGER_S = 0.5  # after the drain, keep refusing with UNAVAILABLE this long
 
 
@@ -91,6 +92,23 @@ def _credentials(cfg: ServerConfig) -> grpc.ServerCredentials | None:
     return grpc.ssl_server_credentials([(key, cert)], root_certificates=ca, require_client_auth=ca is not None)
 
 
+def _keepalive_options(cfg: ServerConfig) -> list[tuple[str, int]]:
+    # Clients' and Envoy's own pings (deploy/envoy.yaml: every 30 s) must be accepted on idle
+    # connections too: gRPC's default answers a ping more often than every 5 min without
+    # calls with GOAWAY (too_many_pings).
+    accept_pings = [("grpc.keepalive_permit_without_calls", 1),
+                    ("grpc.http2.min_recv_ping_interval_without_data_ms", MIN_CLIENT_PING_INTERVAL_MS)]
+    if cfg.keepalive_s <= 0:
+        return accept_pings
+    return accept_pings + [("grpc.keepalive_time_ms", int(cfg.keepalive_s * 1e3)),
+                           ("grpc.keepalive_timeout_ms", int(cfg.keepalive_timeout_s * 1e3)),
+                           # what gRPC core (1.6x-1.8x) really times an unanswered ping with;
+                           # its keepalive timeout alone is not enforced (grpc/grpc#39239)
+                           ("grpc.http2.ping_timeout_ms", int(cfg.keepalive_timeout_s * 1e3)),
+                           # keep pinging an open stream that is idle between frames
+                           ("grpc.http2.max_pings_without_data", 0)]
+
+
 def _load(handle: ServerHandle) -> None:
     cfg = handle.config
     try:
@@ -124,6 +142,8 @@ def create_server(cfg: ServerConfig, load_in_background: bool = True) -> ServerH
     if not 0 <= cfg.default_polish_iterations <= cfg.max_polish_iterations:
         raise ValueError(f"--default-polish-iterations {cfg.default_polish_iterations} must be in "
                          f"0..--max-polish-iterations ({cfg.max_polish_iterations})")
+    if cfg.keepalive_s > 0 and cfg.keepalive_timeout_s <= 0:
+        raise ValueError(f"--keepalive-timeout-s {cfg.keepalive_timeout_s} must be > 0 while --keepalive-s is on")
     if cfg.max_streams < 0:
         raise ValueError(f"--max-streams {cfg.max_streams} must be >= 0 (0: TrackPose refused)")
     telemetry = Telemetry()
@@ -142,7 +162,7 @@ def create_server(cfg: ServerConfig, load_in_background: bool = True) -> ServerH
         futures.ThreadPoolExecutor(max_workers=capacity + EXTRA_THREADS, thread_name_prefix="rpc"),
         interceptors=[ErrorMappingInterceptor(telemetry)],
         options=[("grpc.max_receive_message_length", max_bytes), ("grpc.max_send_message_length", max_bytes),
-                 ("grpc.so_reuseport", 1)],
+                 ("grpc.so_reuseport", 1), *_keepalive_options(cfg)],
         maximum_concurrent_rpcs=capacity + EXTRA_THREADS,  # hard backstop behind the admission queue
     )
     refiner_pb2_grpc.add_PoseRefinerServicer_to_server(servicer, server)

@@ -9,6 +9,9 @@ with RESOURCE_EXHAUSTED naming the flag, and the server keeps answering everythi
 from __future__ import annotations
 
 import queue
+import signal
+import subprocess
+import sys
 
 import grpc
 import pytest
@@ -17,7 +20,7 @@ from grpc_health.v1 import health_pb2
 from gmflow.v1 import refiner_pb2 as pb
 from gmflow.v1 import refiner_pb2_grpc as pb_grpc
 from service.client import camera_message, image_message, pose_message
-from tests.support import ServerProcess, make_scenes, refine_request, scrape_metrics, wait_until
+from tests.support import REPO_ROOT, ServerProcess, make_scenes, refine_request, scrape_metrics, wait_until
 
 MAX_STREAMS = 2
 WORKERS, QUEUE = 1, 1
@@ -114,3 +117,49 @@ def test_a_stream_cancelled_while_idle_gives_its_slot_back(server, scene):
         finally:
             replacement.close()
         assert list(replacement.call) == []
+
+
+# A tracking client whose process stops answering without closing its connection (what a power
+# cut or a pulled cable looks like from the server): it opens a stream, says so, and idles.
+VANISHING_CLIENT = """
+import sys, threading
+import grpc
+from gmflow.v1 import refiner_pb2 as pb, refiner_pb2_grpc as pb_grpc
+stub = pb_grpc.PoseRefinerStub(grpc.insecure_channel(sys.argv[1]))
+start = pb.TrackPoseRequest(start=pb.TrackStart(object_id=sys.argv[2], camera=pb.CameraIntrinsics(
+    fx=572.4, fy=572.4, cx=319.5, cy=239.5), initial_pose=pb.Pose(rotation=[1, 0, 0, 0, 1, 0, 0, 0, 1],
+    translation=[0, 0, 0.6])))
+forever = threading.Event()
+
+
+def requests():
+    yield start
+    forever.wait()
+
+
+call = stub.TrackPose(requests())
+print("open", flush=True)
+forever.wait()
+"""
+
+
+def test_a_vanished_client_is_found_by_keepalive_and_its_slot_given_back(scene):
+    with ServerProcess("--max-streams", "1", "--keepalive-s", "1", "--keepalive-timeout-s", "1",
+                       workers=WORKERS, queue_size=QUEUE) as server:
+        client = subprocess.Popen([sys.executable, "-c", VANISHING_CLIENT, server.target, scene.object_ids[0]],
+                                  stdout=subprocess.PIPE, text=True, cwd=REPO_ROOT)
+        try:
+            assert client.stdout.readline().strip() == "open"
+            wait_until(lambda: streams_open(server) == 1, 20.0, "the client's stream counted")
+            client.send_signal(signal.SIGSTOP)  # no more HTTP/2 ping acks; the TCP connection stays
+            wait_until(lambda: streams_open(server) == 0, 20.0, "keepalive closing the dead connection")
+            with server.channel() as channel:
+                stream = OpenStream(pb_grpc.PoseRefinerStub(channel), scene)
+                try:
+                    assert stream.track_one_frame(1).frame_id == 1
+                finally:
+                    stream.close()
+                assert list(stream.call) == []
+        finally:
+            client.kill()
+            client.wait()
