@@ -74,10 +74,21 @@ def _timings(msg: pb.StageTimings) -> dict[str, float]:
 
 
 def make_channel(target: str, tls_ca: str = "", tls_cert: str = "", tls_key: str = "", max_attempts: int = 3,
-                 max_message_mb: int = 16, server_name: str = "") -> grpc.Channel:
+                 max_message_mb: int = 16, server_name: str = "", keepalive_s: float = 30.0,
+                 keepalive_timeout_s: float = 10.0) -> grpc.Channel:
+    """``keepalive_s``: while a call is open, ping the server after this long without traffic
+    and fail the call (UNAVAILABLE) when no answer comes within ``keepalive_timeout_s``.  A
+    TrackPose stream without a deadline then notices a server that died with its connection
+    open, instead of waiting for TCP to give up; 0 = off.  The server accepts pings every 10 s
+    or slower (``service.server``)."""
     options = [("grpc.enable_retries", 1), ("grpc.service_config", _service_config(max_attempts)),
                ("grpc.max_send_message_length", max_message_mb * 2**20),
                ("grpc.max_receive_message_length", max_message_mb * 2**20)]
+    if keepalive_s > 0:
+        timeout_ms = int(keepalive_timeout_s * 1e3)
+        options += [("grpc.keepalive_time_ms", int(keepalive_s * 1e3)), ("grpc.keepalive_timeout_ms", timeout_ms),
+                    ("grpc.http2.ping_timeout_ms", timeout_ms),  # what gRPC core times the ping with
+                    ("grpc.http2.max_pings_without_data", 0)]  # keep pinging a stream idle between frames
     if server_name:
         options.append(("grpc.ssl_target_name_override", server_name))
     if tls_ca or tls_cert:

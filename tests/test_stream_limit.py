@@ -12,6 +12,8 @@ import queue
 import signal
 import subprocess
 import sys
+import threading
+import time
 
 import grpc
 import pytest
@@ -19,7 +21,7 @@ from grpc_health.v1 import health_pb2
 
 from gmflow.v1 import refiner_pb2 as pb
 from gmflow.v1 import refiner_pb2_grpc as pb_grpc
-from service.client import camera_message, image_message, pose_message
+from service.client import PoseRefinerClient, camera_message, image_message, pose_message
 from tests.support import REPO_ROOT, ServerProcess, make_scenes, refine_request, scrape_metrics, wait_until
 
 MAX_STREAMS = 2
@@ -163,3 +165,28 @@ def test_a_vanished_client_is_found_by_keepalive_and_its_slot_given_back(scene):
         finally:
             client.kill()
             client.wait()
+
+
+def test_a_tracking_client_notices_a_server_that_stopped_answering(scene):
+    """The other side of keepalive: the typed client's stream fails with UNAVAILABLE soon after
+    the server stops answering with the connection left open, instead of hanging."""
+    with ServerProcess(workers=WORKERS, queue_size=QUEUE) as server:
+        frames_wanted = threading.Event()
+
+        def frames():
+            yield scene.image
+            frames_wanted.wait()  # idle after the first frame, as between camera frames
+
+        with PoseRefinerClient(server.target, keepalive_s=1.0, keepalive_timeout_s=1.0) as client:
+            track = client.track(scene.object_ids[0], scene.K, scene.poses_init[0], frames(), iterations=2)
+            next(track)
+            server.signal(signal.SIGSTOP)
+            try:
+                t0 = time.monotonic()
+                with pytest.raises(grpc.RpcError) as err:
+                    next(track)
+                assert err.value.code() == grpc.StatusCode.UNAVAILABLE
+                assert time.monotonic() - t0 < 15.0
+            finally:
+                server.signal(signal.SIGCONT)
+                frames_wanted.set()
