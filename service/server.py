@@ -32,10 +32,10 @@ from service.telemetry import Telemetry
 log = logging.getLogger(__name__)
 
 SERVICE_NAME = refiner_pb2.DESCRIPTOR.services_by_name["PoseRefiner"].full_name
-EXTRA_THREADS = 8  # beyond workers + queue: health checks, ListObjects, reflection stay answerable
-
-
+EXTRA_THREADS = 8  # beyond workers + queue + streams: health checks, ListObjects, reflection stay answerable
 MIN_CLIENT_PING_INTERVAL_MS = 10_000  # a client pinging more often than this gets ping strikes
+
+
 SHUTDOWN_LINGER_S = 0.5  # after the drain, keep refusing with UNAVAILABLE this long
 
 
