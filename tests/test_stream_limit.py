@@ -4,7 +4,9 @@ A stream holds one of the server's RPC threads for as long as it is open, idle b
 included.  Unbounded, a handful of idle tracking clients took every thread: health checks and
 every other call were refused by gRPC itself ("Concurrent RPC limit exceeded"), so a liveness
 probe would restart the pod under tracking load.  Now the stream past the limit is refused
-with RESOURCE_EXHAUSTED naming the flag, and the server keeps answering everything else."""
+with RESOURCE_EXHAUSTED naming the flag, and the server keeps answering everything else.
+Keepalive pings, both ways, free a stream whose other end stopped answering with its
+connection left open."""
 
 from __future__ import annotations
 
