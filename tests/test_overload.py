@@ -133,10 +133,15 @@ def test_burst_at_four_times_capacity(shipped_model_dir, scene):
             # queued), so its latency is at most CAPACITY service times, whatever the offered
             # load; an unbounded queue would make it grow with CONCURRENCY.  Service time is
             # measured under the same load (the load generator shares the CPU), with one
-            # service time and 0.2 s for transport and thread wake-ups as slack.
+            # service time and 0.4 s as slack for transport and thread wake-ups: the ~150
+            # refused calls a second still have their 0.9 MB raw images received and parsed,
+            # in Python threads that share the GIL with the worker (every burst client reaches
+            # the servicer since the thread pool also holds room for --max-streams streams;
+            # 0.2 s was exceeded by 0.09 s once in five runs).  An unbounded queue would give
+            # about CONCURRENCY service times, 1.7 s here.
             p99 = float(np.percentile(admitted, 99))
             service = float(np.percentile(compute, 99))
-            bound = (CAPACITY + 1) * service + 0.2
+            bound = (CAPACITY + 1) * service + 0.4
             assert p99 < bound, f"p99 {p99:.3f} s vs bound {bound:.3f} s (service p99 {service:.3f} s)"
             # Refused by admission, or by gRPC's own concurrency backstop (same code).
             by_admission = [c for c in refused if "capacity" in c.details]
