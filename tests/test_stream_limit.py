@@ -54,6 +54,16 @@ class OpenStream:
         self.requests.put(None)
 
 
+def assert_a_new_stream_tracks(stub, scene, frame_id: int) -> None:
+    """A stream opened now is admitted, refines a frame and ends cleanly (OK) when closed."""
+    stream = OpenStream(stub, scene)
+    try:
+        assert stream.track_one_frame(frame_id).frame_id == frame_id
+    finally:
+        stream.close()
+    assert list(stream.call) == []
+
+
 @pytest.fixture(scope="module")
 def server():
     with ServerProcess("--max-streams", str(MAX_STREAMS), workers=WORKERS, queue_size=QUEUE) as proc:
@@ -97,12 +107,7 @@ def test_streams_past_the_limit_are_refused_and_everything_else_is_still_answere
         for stream in held:
             assert list(stream.call) == []  # ended cleanly, OK
         wait_until(lambda: streams_open(server) == 0, 10.0, "the closed streams released")
-        again = OpenStream(stub, scene)  # a slot freed is a slot reusable
-        try:
-            assert again.track_one_frame(3).frame_id == 3
-        finally:
-            again.close()
-        assert list(again.call) == []
+        assert_a_new_stream_tracks(stub, scene, 3)  # a slot freed is a slot reusable
 
 
 def test_a_stream_cancelled_while_idle_gives_its_slot_back(server, scene):
@@ -115,12 +120,7 @@ def test_a_stream_cancelled_while_idle_gives_its_slot_back(server, scene):
         for stream in streams:
             stream.call.cancel()  # idle: the server's generator is not running when it goes
         wait_until(lambda: streams_open(server) == 0, 10.0, "cancelled streams released")
-        replacement = OpenStream(stub, scene)
-        try:
-            assert replacement.track_one_frame(2).frame_id == 2
-        finally:
-            replacement.close()
-        assert list(replacement.call) == []
+        assert_a_new_stream_tracks(stub, scene, 2)
 
 
 # A tracking client whose process stops answering without closing its connection (what a power
@@ -158,12 +158,7 @@ def test_a_vanished_client_is_found_by_keepalive_and_its_slot_given_back(scene):
             client.send_signal(signal.SIGSTOP)  # no more HTTP/2 ping acks; the TCP connection stays
             wait_until(lambda: streams_open(server) == 0, 20.0, "keepalive closing the dead connection")
             with server.channel() as channel:
-                stream = OpenStream(pb_grpc.PoseRefinerStub(channel), scene)
-                try:
-                    assert stream.track_one_frame(1).frame_id == 1
-                finally:
-                    stream.close()
-                assert list(stream.call) == []
+                assert_a_new_stream_tracks(pb_grpc.PoseRefinerStub(channel), scene, 1)
         finally:
             client.kill()
             client.wait()
