@@ -49,6 +49,7 @@ ENV PATH=/opt/venv/bin:$PATH \
     GMFLOW_HOST=0.0.0.0 \
     GMFLOW_PORT=50051 \
     GMFLOW_METRICS_PORT=9090 \
+    GMFLOW_HEALTH_PORT=50052 \
     GMFLOW_LOG_JSON=true \
     PYOPENGL_PLATFORM=osmesa \
     MESA_SHADER_CACHE_DISABLE=true \
@@ -58,9 +59,10 @@ ENV PATH=/opt/venv/bin:$PATH \
 # Numeric, so Kubernetes' runAsNonRoot can check it without reading /etc/passwd.
 USER 10001:10001
 WORKDIR /opt/gmflow
-EXPOSE 50051 9090
+EXPOSE 50051 9090 50052
 
-# grpc.health.v1 of the refiner service: NOT_SERVING while the model loads and while draining.
+# grpc.health.v1 of the refiner service on the health port (GMFLOW_HEALTH_PORT, which answers
+# even while a flood fills the main port): NOT_SERVING while the model loads and while draining.
 HEALTHCHECK --interval=10s --timeout=5s --start-period=60s --retries=3 \
   CMD ["python", "-m", "service.healthprobe", "--service", "gmflow.v1.PoseRefiner", "--quiet"]
 

@@ -29,7 +29,8 @@ services:
       # GMFLOW_OBJECTS: /data/objects
       # GMFLOW_MODEL: /data/model
     # volumes: ["./my-objects:/data/objects:ro", "./my-model:/data/model:ro"]
-    expose: ["50051", "9090"]  # reached through Envoy (gRPC) and Prometheus (metrics) only
+    # reached through Envoy (gRPC) and Prometheus (metrics) only; 50052: health, for the probe
+    expose: ["50051", "9090", "50052"]
     healthcheck:
       test: ["CMD", "python", "-m", "service.healthprobe", "--service", "gmflow.v1.PoseRefiner", "--quiet"]
       interval: 10s

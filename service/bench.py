@@ -120,7 +120,7 @@ def start_server(args: argparse.Namespace, workdir: Path) -> ServerUnderTest:
     """``gmflow serve`` on free loopback ports; returns once health reports SERVING."""
     port_file, log_path = workdir / "port", workdir / "server.log"
     cmd = [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", "0", "--metrics-port", "0",
-           "--port-file", str(port_file), "--log-level", "WARNING"]
+           "--health-port", "-1", "--port-file", str(port_file), "--log-level", "WARNING"]
     for flag in ("model", "objects", "workers", "ort_threads", "queue_size"):
         value = getattr(args, flag)
         if value not in (None, ""):
@@ -134,7 +134,7 @@ def start_server(args: argparse.Namespace, workdir: Path) -> ServerUnderTest:
             server.stop()
             raise RuntimeError(f"the server did not start:\n{log_path.read_text(errors='replace')[-3000:]}")
         time.sleep(0.1)
-    port, metrics_port = port_file.read_text().split()
+    port, metrics_port, _health_port = port_file.read_text().split()
     server.target, server.metrics_url = f"127.0.0.1:{port}", f"http://127.0.0.1:{metrics_port}/metrics"
     return server
 

@@ -28,6 +28,10 @@ class ServerConfig:
     model: str = field(default_factory=lambda: _default_path("models/gmflow-small"))
     objects: str = field(default_factory=lambda: _default_path("objects/demo"))
     metrics_port: int = 9090  # Prometheus /metrics; -1 = off, 0 = pick a free port
+    # grpc.health.v1 alone, plaintext, on its own port, threads and RPC limit, for liveness
+    # probes: on the main port health checks count against the same concurrent-RPC backstop as
+    # the traffic and are refused with it under a flood.  -1 = off, 0 = pick a free port.
+    health_port: int = 50052
     workers: int = 2  # requests computed concurrently (one renderer + ORT run each)
     queue_size: int = 8  # admitted requests waiting for a worker; beyond: RESOURCE_EXHAUSTED
     # TrackPose streams open at once; beyond: RESOURCE_EXHAUSTED.  Each open stream holds an RPC

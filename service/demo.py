@@ -30,7 +30,7 @@ def start_local_server(model: str = "", objects: str = "", extra: list[str] | No
     """Start ``gmflow serve`` on a free port; returns (process, address) once it is SERVING."""
     port_file = Path(tempfile.mkdtemp()) / "port"
     cmd = [sys.executable, "-m", "service.cli", "serve", "--port", "0", "--metrics-port", "-1",
-           "--host", "127.0.0.1", "--port-file", str(port_file)]
+           "--health-port", "-1", "--host", "127.0.0.1", "--port-file", str(port_file)]
     if model:
         cmd += ["--model", model]
     if objects:

@@ -1,9 +1,11 @@
 """A tiny ``grpc.health.v1`` probe: exit 0 iff the target reports SERVING.
 
 It is the container's HEALTHCHECK and the compose healthcheck, so it imports only grpc and the
-health stubs (no torch, no numpy, no model) and finishes in well under a second::
+health stubs (no torch, no numpy, no model) and finishes in well under a second.  By default
+it asks the health port (``--health-port``, 50052), which answers even while a flood fills the
+main port's concurrent-RPC limit::
 
-    python -m service.healthprobe --target 127.0.0.1:50051 --service gmflow.v1.PoseRefiner
+    python -m service.healthprobe --target 127.0.0.1:50052 --service gmflow.v1.PoseRefiner
 
 Exit codes follow Docker's HEALTHCHECK contract: 0 healthy, 1 unhealthy (NOT_SERVING, unknown
 service, unreachable, timed out).  Docker reserves 2, so it is never used.  The reason for a
@@ -20,12 +22,18 @@ from pathlib import Path
 import grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
+from service.config import ServerConfig
+
 HEALTHY, UNHEALTHY = 0, 1
 
 
 def default_target() -> str:
-    """The local server's port as the container configures it (``GMFLOW_PORT``)."""
-    return f"127.0.0.1:{os.environ.get('GMFLOW_PORT', '50051')}"
+    """The local server's health port as the container configures it (``GMFLOW_HEALTH_PORT``),
+    or its main port (``GMFLOW_PORT``) when the health port is off (-1)."""
+    health_port = int(os.environ.get("GMFLOW_HEALTH_PORT", ServerConfig.health_port))
+    if health_port > 0:
+        return f"127.0.0.1:{health_port}"
+    return f"127.0.0.1:{os.environ.get('GMFLOW_PORT', ServerConfig.port)}"
 
 
 def _channel(target: str, tls_ca: str, tls_cert: str, tls_key: str, authority: str) -> grpc.Channel:
@@ -59,7 +67,8 @@ def check(target: str, service: str = "", timeout_s: float = 3.0, tls_ca: str = 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m service.healthprobe", description=__doc__.split("\n\n")[0])
-    p.add_argument("--target", default=default_target(), help="host:port (default 127.0.0.1:$GMFLOW_PORT or :50051)")
+    p.add_argument("--target", default=default_target(), help="host:port (default 127.0.0.1:$GMFLOW_HEALTH_PORT, or :50052; "
+                   "with the health port off (-1), :$GMFLOW_PORT or :50051)")
     p.add_argument("--service", default="", help="health service name; '' = the whole server")
     p.add_argument("--timeout", type=float, default=3.0, help="seconds for the whole check")
     p.add_argument("--tls-ca", default="", help="PEM roots: the target speaks TLS")

@@ -34,6 +34,10 @@ log = logging.getLogger(__name__)
 SERVICE_NAME = refiner_pb2.DESCRIPTOR.services_by_name["PoseRefiner"].full_name
 EXTRA_THREADS = 8  # beyond workers + queue + streams: health checks, ListObjects, reflection stay answerable
 MIN_CLIENT_PING_INTERVAL_MS = 10_000  # a client pinging more often than this gets ping strikes
+# The health port's own pool and RPC limit.  Check is a dictionary lookup and the
+# non-blocking Watch gives its thread back at once, so two threads answer any probe rate.
+HEALTH_THREADS = 2
+HEALTH_MAX_RPCS = 64
 
 
 SHUTDOWN_LINGER_S = 0.5  # after the drain, keep refusing with UNAVAILABLE this long
@@ -49,11 +53,13 @@ class ServerHandle:
     admission: AdmissionController
     telemetry: Telemetry
     metrics_port: int | None = None
+    health_port: int | None = None
     ready: threading.Event = field(default_factory=threading.Event)
     failed: list[BaseException] = field(default_factory=list)
     renderers: RendererPool | None = None
     polish_renderers: RendererPool | None = None
     _metrics_server: object | None = None
+    _health_server: grpc.Server | None = None
 
     def wait_ready(self, timeout: float | None = None) -> bool:
         return self.ready.wait(timeout)
@@ -74,6 +80,8 @@ class ServerHandle:
         time.sleep(min(SHUTDOWN_LINGER_S, max(grace - (time.monotonic() - t0), 0.0)))
         remaining = max(grace - (time.monotonic() - t0), 0.5)
         self.server.stop(remaining).wait(remaining + 1)
+        if self._health_server is not None:  # last: probes see NOT_SERVING throughout the drain
+            self._health_server.stop(0).wait(1)
         if self._metrics_server is not None:
             self._metrics_server.shutdown()
         if self.renderers is not None:
@@ -107,6 +115,32 @@ def _keepalive_options(cfg: ServerConfig) -> list[tuple[str, int]]:
                            ("grpc.http2.ping_timeout_ms", int(cfg.keepalive_timeout_s * 1e3)),
                            # keep pinging an open stream that is idle between frames
                            ("grpc.http2.max_pings_without_data", 0)]
+
+
+def _bind(server: grpc.Server, address: str, flag: str, creds: grpc.ServerCredentials | None = None) -> int:
+    """Add a listening port; a port in use (or a bad host) is an OSError naming the flag."""
+    try:
+        port = server.add_secure_port(address, creds) if creds else server.add_insecure_port(address)
+    except RuntimeError as exc:  # grpcio raises where older releases returned 0
+        raise OSError(f"could not bind {flag} {address}: is the port in use?") from exc
+    if port == 0:
+        raise OSError(f"could not bind {flag} {address}: is the port in use?")
+    return port
+
+
+def _start_health_server(cfg: ServerConfig, health_servicer: health.HealthServicer) -> tuple[grpc.Server, int]:
+    """grpc.health.v1 alone, on ``cfg.health_port``, sharing the main server's statuses.
+
+    The main port's ``maximum_concurrent_rpcs`` counts health checks together with the traffic,
+    so a flood past it refuses them too, and a liveness probe there would restart a pod that is
+    busy, not broken.  Plaintext: Kubernetes' gRPC probes speak no TLS, and a status is all
+    this port tells."""
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=HEALTH_THREADS, thread_name_prefix="health"),
+                         maximum_concurrent_rpcs=HEALTH_MAX_RPCS)
+    health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
+    port = _bind(server, f"{cfg.host}:{cfg.health_port}", "--health-port")
+    server.start()
+    return server, port
 
 
 def _load(handle: ServerHandle) -> None:
@@ -174,11 +208,11 @@ def create_server(cfg: ServerConfig, load_in_background: bool = True) -> ServerH
         (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME), server)
     address = f"{cfg.host}:{cfg.port}"
     creds = _credentials(cfg)
-    port = server.add_secure_port(address, creds) if creds else server.add_insecure_port(address)
-    if port == 0:
-        raise OSError(f"could not bind {address}")
+    port = _bind(server, address, "--port", creds)
     handle = ServerHandle(server=server, port=port, config=cfg, servicer=servicer, health=health_servicer,
                           admission=admission, telemetry=telemetry)
+    if cfg.health_port >= 0:
+        handle._health_server, handle.health_port = _start_health_server(cfg, health_servicer)
     telemetry.attach_live(lambda: {
         "in_flight": admission.active, "queued": admission.waiting, "streams_open": streams.open,
         "ready": float(handle.ready.is_set()),
@@ -194,8 +228,8 @@ def create_server(cfg: ServerConfig, load_in_background: bool = True) -> ServerH
         handle._metrics_server = metrics_server
         handle.metrics_port = metrics_server.server_port
     server.start()
-    log.info("listening on %s (port %d, %s), metrics on %s", address, port, "TLS" if creds else "plaintext",
-             handle.metrics_port)
+    log.info("listening on %s (port %d, %s), metrics on %s, health on %s", address, port,
+             "TLS" if creds else "plaintext", handle.metrics_port, handle.health_port)
     if load_in_background:
         threading.Thread(target=_load, args=(handle,), name="model-loader", daemon=True).start()
     else:
@@ -206,9 +240,13 @@ def create_server(cfg: ServerConfig, load_in_background: bool = True) -> ServerH
 def serve(cfg: ServerConfig, port_file: str = "") -> int:
     """Run until SIGTERM/SIGINT, then drain gracefully.  Returns the exit code."""
     logs.configure(cfg.log_level, cfg.log_json)
-    handle = create_server(cfg)
+    try:
+        handle = create_server(cfg)
+    except (OSError, ValueError) as exc:  # a flag's value: say which, without a traceback
+        log.error("cannot start: %s", exc)
+        return 2
     if port_file:
-        Path(port_file).write_text(f"{handle.port} {handle.metrics_port or 0}\n")
+        Path(port_file).write_text(f"{handle.port} {handle.metrics_port or 0} {handle.health_port or 0}\n")
     stop = threading.Event()
 
     def on_signal(signum, _frame):

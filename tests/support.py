@@ -48,7 +48,7 @@ class ServerProcess:
         self.port_file = Path(self._tmp.name) / "port"
         self.log_path = Path(self._tmp.name) / "server.log"
         self.cmd = [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", "0",
-                    "--metrics-port", "0", "--port-file", str(self.port_file),
+                    "--metrics-port", "0", "--health-port", "0", "--port-file", str(self.port_file),
                     "--model", str(model or model_dir()), "--objects", str(objects),
                     "--workers", str(workers), "--queue-size", str(queue_size),
                     "--ort-threads", str(ort_threads), *args]
@@ -57,6 +57,7 @@ class ServerProcess:
         self.proc: subprocess.Popen | None = None
         self.port = 0
         self.metrics_port = 0
+        self.health_port = 0
 
     @property
     def target(self) -> str:
@@ -77,7 +78,7 @@ class ServerProcess:
             if time.monotonic() > deadline:
                 raise TimeoutError(f"server did not bind:\n{self.log()}")
             time.sleep(0.05)
-        self.port, self.metrics_port = (int(x) for x in self.port_file.read_text().split())
+        self.port, self.metrics_port, self.health_port = (int(x) for x in self.port_file.read_text().split())
         if wait_serving:
             self.wait_health(health_pb2.HealthCheckResponse.SERVING, deadline - time.monotonic())
         return self
@@ -96,8 +97,9 @@ class ServerProcess:
                 return int(line.split()[1]) * 1024  # reported in kB
         raise RuntimeError("no VmRSS line")
 
-    def health(self, service: str = "", timeout_s: float = 2.0) -> int:
-        with self.channel() as channel:
+    def health(self, service: str = "", timeout_s: float = 2.0, on_health_port: bool = False) -> int:
+        """``Health.Check`` on the main port, or on the plaintext ``--health-port``."""
+        with (grpc.insecure_channel(f"127.0.0.1:{self.health_port}") if on_health_port else self.channel()) as channel:
             stub = health_pb2_grpc.HealthStub(channel)
             return stub.Check(health_pb2.HealthCheckRequest(service=service), timeout=timeout_s).status
 

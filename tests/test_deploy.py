@@ -154,7 +154,8 @@ def test_runtime_stage_runs_as_non_root_with_grpc_healthcheck(runtime, k8s):
     assert exec_form(entry) == ["gmflow", "serve"]
     exposed = {p for ins, args in runtime if ins == "EXPOSE" for p in args.split()}
     env = _env_of(runtime)
-    assert {env["GMFLOW_PORT"], env["GMFLOW_METRICS_PORT"]} <= exposed
+    assert {env["GMFLOW_PORT"], env["GMFLOW_METRICS_PORT"], env["GMFLOW_HEALTH_PORT"]} <= exposed
+    assert int(env["GMFLOW_HEALTH_PORT"]) == ServerConfig().health_port  # where the probe looks by default
 
 
 def test_runtime_stage_installs_no_torch_and_no_build_tools(runtime):
@@ -321,13 +322,14 @@ def test_prometheus_scrapes_every_replica_and_envoy(compose):
 # ----------------------------------------------------------------------------- Kubernetes
 
 
-def test_k8s_deployment_probes_are_native_grpc_on_the_serving_port(k8s):
+def test_k8s_deployment_probes_are_native_grpc_on_the_health_port(k8s):
     pod = k8s["Deployment"]["spec"]["template"]["spec"]
     (container,) = pod["containers"]
     ports = {p["name"]: p["containerPort"] for p in container["ports"]}
-    assert ports == {"grpc": ServerConfig().port, "metrics": ServerConfig().metrics_port}
+    defaults = ServerConfig()
+    assert ports == {"grpc": defaults.port, "metrics": defaults.metrics_port, "health": defaults.health_port}
     for probe in ("startupProbe", "readinessProbe", "livenessProbe"):
-        assert container[probe]["grpc"]["port"] == ports["grpc"], probe
+        assert container[probe]["grpc"]["port"] == ports["health"], probe
     assert container["readinessProbe"]["grpc"]["service"] == SERVICE_NAME
     assert container["startupProbe"]["grpc"]["service"] == SERVICE_NAME
     env = {e["name"]: e["value"] for e in container["env"]}
@@ -350,7 +352,8 @@ def test_k8s_resources_service_hpa_and_pdb_fit_together(k8s):
     service = k8s["Service"]
     assert service["spec"]["clusterIP"] == "None", "headless: per-request balancing in the client or Envoy"
     assert service["spec"]["selector"].items() <= labels.items()
-    assert {p["targetPort"] for p in service["spec"]["ports"]} == {p["name"] for p in container["ports"]}
+    # Every port but health, which only the kubelet asks, on the pod itself.
+    assert {p["targetPort"] for p in service["spec"]["ports"]} == {p["name"] for p in container["ports"]} - {"health"}
 
     hpa = k8s["HorizontalPodAutoscaler"]["spec"]
     assert hpa["scaleTargetRef"]["name"] == deployment["metadata"]["name"]

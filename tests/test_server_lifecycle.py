@@ -105,6 +105,7 @@ def test_health_is_not_serving_until_the_model_is_loaded(shipped_model_dir, slow
             watch = HealthWatch(channel, SERVICE)
             first = wait_until(lambda: watch.statuses[:1], 30, "the first health status")[0]
             assert first == NOT_SERVING
+            assert proc.health(SERVICE, on_health_port=True) == NOT_SERVING  # one status, both ports
             # While loading, RPCs are refused with UNAVAILABLE (retryable), not served half-ready.
             with pytest.raises(grpc.RpcError) as err:
                 pb_grpc.PoseRefinerStub(channel).GetServerInfo(pb.GetServerInfoRequest(), timeout=5)
@@ -113,6 +114,7 @@ def test_health_is_not_serving_until_the_model_is_loaded(shipped_model_dir, slow
             watch.cancel()
             assert watch.statuses[0] == NOT_SERVING and watch.statuses[-1] == SERVING
             assert proc.health("") == SERVING
+            assert proc.health(SERVICE, on_health_port=True) == SERVING
             info = pb_grpc.PoseRefinerStub(channel).GetServerInfo(pb.GetServerInfoRequest(), timeout=5)
             assert info.model
     finally:
@@ -166,6 +168,7 @@ def test_sigterm_drains_in_flight_calls_and_refuses_new_ones(shipped_model_dir, 
 
             wait_until(lambda: NOT_SERVING in watch.statuses, 10, "NOT_SERVING after SIGTERM")
             watch.cancel()  # a Watch is an in-flight call too; a client drops it when told
+            assert proc.health("", on_health_port=True) == NOT_SERVING  # probes there see the drain
             assert not all(c.done() for c in calls), "the drain must still have work in flight"
             with pytest.raises(grpc.RpcError) as err:
                 stub.RefinePose(refine_request(scene), timeout=10)

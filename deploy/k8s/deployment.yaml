@@ -36,6 +36,7 @@ spec:
           ports:
             - { name: grpc, containerPort: 50051, protocol: TCP }
             - { name: metrics, containerPort: 9090, protocol: TCP }
+            - { name: health, containerPort: 50052, protocol: TCP }
           env:
             - { name: GMFLOW_WORKERS, value: "2" }
             - { name: GMFLOW_QUEUE_SIZE, value: "8" }
@@ -56,18 +57,20 @@ spec:
             requests: { cpu: "1", memory: 600Mi }
             limits: { memory: 1Gi }  # no CPU limit: CFS throttling would inflate tail latency
           # Native gRPC probes (grpc.health.v1): NOT_SERVING until the model is loaded and
-          # warmed up, and again while draining.
+          # warmed up, and again while draining.  They ask the health port (GMFLOW_HEALTH_PORT,
+          # its own threads and RPC limit): on 50051 a flood past the concurrent-RPC backstop
+          # refuses health checks too, and a busy pod would fail liveness and be restarted.
           startupProbe:
-            grpc: { port: 50051, service: gmflow.v1.PoseRefiner }
+            grpc: { port: 50052, service: gmflow.v1.PoseRefiner }
             periodSeconds: 2
             failureThreshold: 60  # model load + warm-up: up to 2 minutes
           readinessProbe:
-            grpc: { port: 50051, service: gmflow.v1.PoseRefiner }
+            grpc: { port: 50052, service: gmflow.v1.PoseRefiner }
             periodSeconds: 5
             timeoutSeconds: 2
             failureThreshold: 2
           livenessProbe:
-            grpc: { port: 50051 }  # the whole server ("" service)
+            grpc: { port: 50052 }  # the whole server ("" service)
             periodSeconds: 10
             timeoutSeconds: 3
             failureThreshold: 3

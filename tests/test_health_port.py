@@ -1,0 +1,109 @@
+"""The health port (``--health-port``): grpc.health.v1 alone, on its own threads and RPC limit.
+
+On the main port health checks count against the same ``maximum_concurrent_rpcs`` backstop as
+the traffic, so a flood past it refuses them too ("Concurrent RPC limit exceeded"), and a
+liveness probe there would restart a pod that is busy, not broken.  The flood here is open
+``Health.Watch`` streams: each is an RPC in flight for as long as it is open, and they cost the
+server nothing else, so the test fills the limit without computing anything."""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+
+import grpc
+import pytest
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+from gmflow.v1 import refiner_pb2 as pb
+from gmflow.v1 import refiner_pb2_grpc as pb_grpc
+from service.server import EXTRA_THREADS
+from tests.support import REPO_ROOT, ServerProcess, wait_until
+
+SERVICE = "gmflow.v1.PoseRefiner"
+SERVING = health_pb2.HealthCheckResponse.SERVING
+WORKERS, QUEUE, MAX_STREAMS = 1, 1, 0
+MAIN_PORT_LIMIT = WORKERS + QUEUE + MAX_STREAMS + EXTRA_THREADS  # server.py's maximum_concurrent_rpcs
+HANG_GUARD_S = 30
+
+
+def _probe(env: dict[str, str], *args: str) -> subprocess.CompletedProcess:
+    """The container's HEALTHCHECK command, with its default target taken from ``env``."""
+    return subprocess.run([sys.executable, "-m", "service.healthprobe", "--timeout", "3", *args],
+                          capture_output=True, text=True, timeout=HANG_GUARD_S, cwd=REPO_ROOT,
+                          env={**env, "PYTHONPATH": str(REPO_ROOT)})
+
+
+@pytest.fixture(scope="module")
+def small_server():
+    with ServerProcess("--max-streams", str(MAX_STREAMS), workers=WORKERS, queue_size=QUEUE) as proc:
+        yield proc
+
+
+def test_health_port_answers_while_a_flood_fills_the_main_port(small_server):
+    proc = small_server
+    with proc.channel() as channel:
+        stub = health_pb2_grpc.HealthStub(channel)
+        watches = [stub.Watch(health_pb2.HealthCheckRequest(service="")) for _ in range(MAIN_PORT_LIMIT + 2)]
+        try:
+            for watch in watches[:MAIN_PORT_LIMIT]:
+                assert next(watch).status == SERVING  # admitted: each now holds an RPC slot
+
+            with pytest.raises(grpc.RpcError) as err:  # the main port's backstop refuses health too
+                stub.Check(health_pb2.HealthCheckRequest(service=SERVICE), timeout=5)
+            assert err.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+
+            for service in ("", SERVICE):
+                assert proc.health(service, timeout_s=5, on_health_port=True) == SERVING
+            # The probe the Dockerfile and compose run looks at the health port by default.
+            env = {"GMFLOW_HEALTH_PORT": str(proc.health_port), "PATH": "/usr/bin:/bin"}
+            default = _probe(env, "--service", SERVICE)
+            assert default.returncode == 0, default.stderr
+            assert f"127.0.0.1:{proc.health_port}" in default.stdout
+            main = _probe(env, "--target", proc.target, "--service", SERVICE)
+            assert main.returncode == 1 and "RESOURCE_EXHAUSTED" in main.stderr
+        finally:
+            for watch in watches:
+                watch.cancel()
+    # The flood gone, the main port answers again.
+    wait_until(lambda: _main_port_health(proc) == SERVING, 10, "the main port's health after the flood")
+
+
+def _main_port_health(proc: ServerProcess) -> int | None:
+    try:
+        return proc.health(SERVICE)
+    except grpc.RpcError:
+        return None
+
+
+def test_health_port_serves_health_and_nothing_else(small_server):
+    with grpc.insecure_channel(f"127.0.0.1:{small_server.health_port}") as channel:
+        with pytest.raises(grpc.RpcError) as err:
+            pb_grpc.PoseRefinerStub(channel).ListObjects(pb.ListObjectsRequest(), timeout=5)
+    assert err.value.code() == grpc.StatusCode.UNIMPLEMENTED
+    with pytest.raises(grpc.RpcError) as err:
+        small_server.health("no.such.Service", on_health_port=True)
+    assert err.value.code() == grpc.StatusCode.NOT_FOUND
+
+
+def test_health_port_off():
+    with ServerProcess("--health-port", "-1", workers=1) as proc:
+        assert proc.health_port == 0  # the port file's "off"
+        assert proc.health(SERVICE) == SERVING  # the main port still serves health
+
+
+@pytest.mark.parametrize("flag", ["--health-port", "--port"])
+def test_a_port_in_use_is_a_clean_exit_naming_the_flag(flag):
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        busy = ServerProcess(flag, str(taken.getsockname()[1]), workers=1)
+        try:
+            with pytest.raises(RuntimeError) as err:  # the process exits before writing its ports
+                busy.start(wait_serving=False)
+        finally:
+            busy.stop()
+    assert busy.proc.returncode == 2
+    log = str(err.value)
+    assert f"cannot start: could not bind {flag} 127.0.0.1:" in log and "Traceback" not in log, log[-2000:]
