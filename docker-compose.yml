@@ -29,7 +29,8 @@ services:
       # GMFLOW_OBJECTS: /data/objects
       # GMFLOW_MODEL: /data/model
     # volumes: ["./my-objects:/data/objects:ro", "./my-model:/data/model:ro"]
-    # reached through Envoy (gRPC) and Prometheus (metrics) only; 50052: health, for the probe
+    # reached through Envoy (gRPC) and Prometheus (metrics) only; 50052: health, for the
+    # probe below and Envoy's health checks
     expose: ["50051", "9090", "50052"]
     healthcheck:
       test: ["CMD", "python", "-m", "service.healthprobe", "--service", "gmflow.v1.PoseRefiner", "--quiet"]
@@ -48,6 +49,7 @@ services:
       - /deploy/render_envoy.py
       - --discovery=STRICT_DNS
       - --upstream=refiner:50051
+      - --health-port=50052
       - --listen=0.0.0.0:50051
       - --admin=0.0.0.0:9901
       - --output=/rendered/envoy.yaml

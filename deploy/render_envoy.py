@@ -8,7 +8,8 @@ values::
     python deploy/render_envoy.py --discovery STRICT_DNS --upstream refiner:50051 -o envoy.yaml
     # tests: fixed loopback servers, ports picked by the kernel
     python deploy/render_envoy.py --discovery STATIC --upstream 127.0.0.1:40001 \\
-        --upstream 127.0.0.1:40002 --listen 127.0.0.1:0 --admin 127.0.0.1:0 -o envoy.yaml
+        --upstream 127.0.0.1:40002 --health-port 40003 --health-port 40004 \\
+        --listen 127.0.0.1:0 --admin 127.0.0.1:0 -o envoy.yaml
 
 A placeholder without a value, or a value without a placeholder, is an error: the template and
 this script cannot drift apart silently.
@@ -37,12 +38,24 @@ def split_host_port(address: str) -> tuple[str, int]:
     return host.strip("[]"), int(port)
 
 
-def lb_endpoints(upstreams: list[str]) -> str:
-    """The cluster's endpoint list as a one-line YAML flow sequence (JSON is YAML)."""
+def lb_endpoints(upstreams: list[str], health_ports: list[int]) -> str:
+    """The cluster's endpoint list as a one-line YAML flow sequence (JSON is YAML).
+
+    ``health_ports``: one for every upstream, or one for all; 0 health-checks the serving port.
+    The refiner's own health port answers while a flood fills the serving port's concurrent-RPC
+    limit: checked there instead, every replica of a flooded fleet would fail its checks, and
+    with no panic routing Envoy would refuse all traffic instead of the overflow."""
+    if len(health_ports) not in (1, len(upstreams)):
+        raise ValueError(f"--health-port given {len(health_ports)} times for {len(upstreams)} upstreams "
+                         "(give it once for all, or once per --upstream)")
     entries = []
-    for address in upstreams:
+    for address, health_port in zip(upstreams, health_ports * len(upstreams) if len(health_ports) == 1
+                                    else health_ports):
         host, port = split_host_port(address)
-        entries.append({"endpoint": {"address": {"socket_address": {"address": host, "port_value": port}}}})
+        endpoint: dict = {"address": {"socket_address": {"address": host, "port_value": port}}}
+        if health_port:
+            endpoint["health_check_config"] = {"port_value": health_port}
+        entries.append({"endpoint": endpoint})
     return json.dumps(entries)
 
 
@@ -64,7 +77,7 @@ def template_values(args: argparse.Namespace) -> dict[str, str]:
         "ADMIN_ADDRESS": admin_host,
         "ADMIN_PORT": str(admin_port),
         "UPSTREAM_DISCOVERY": args.discovery,
-        "UPSTREAM_LB_ENDPOINTS": lb_endpoints(args.upstream),
+        "UPSTREAM_LB_ENDPOINTS": lb_endpoints(args.upstream, args.health_port),
         "HEALTH_CHECK_INTERVAL": args.health_check_interval,
         "PER_TRY_TIMEOUT": args.per_try_timeout,
         "ROUTE_TIMEOUT": args.route_timeout,
@@ -99,6 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--upstream", action="append", metavar="HOST:PORT",
                    help="a replica (STATIC) or a DNS name resolving to all replicas (STRICT_DNS); repeatable; "
                         "default refiner:50051")
+    p.add_argument("--health-port", action="append", type=int, metavar="PORT",
+                   help="the replicas' --health-port, where Envoy's health checks go: once for all upstreams or "
+                        "once per --upstream; 0 = the serving port; default 50052")
     p.add_argument("--listen", default="0.0.0.0:50051", metavar="HOST:PORT", help="where clients connect")
     p.add_argument("--admin", default="0.0.0.0:9901", metavar="HOST:PORT",
                    help="Envoy's admin and /stats/prometheus endpoint")
@@ -113,6 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     args.upstream = args.upstream or ["refiner:50051"]
+    args.health_port = args.health_port or [50052]
     try:
         text = render(args.template.read_text(), template_values(args))
     except (KeyError, ValueError) as exc:

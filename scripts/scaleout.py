@@ -20,7 +20,8 @@ def cpu_s(pid):
 
 def run(replicas, tmp, tag):
     cfg = Path(tmp) / f"envoy-{tag}.yaml"
-    r = render_envoy("--discovery=STATIC", *[f"--upstream={s.target}" for s in replicas], "--listen=127.0.0.1:0",
+    r = render_envoy("--discovery=STATIC", *[f"--upstream={s.target}" for s in replicas],
+                     *[f"--health-port={s.health_port}" for s in replicas], "--listen=127.0.0.1:0",
                      "--admin=127.0.0.1:0", "--health-check-interval=0.5s", output=cfg)
     assert r.returncode == 0, r.stderr
     (Path(tmp) / tag).mkdir(); envoy = EnvoyProcess(cfg, Path(tmp) / tag)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import re
+import socket
 import subprocess
 import sys
 import tempfile
@@ -22,6 +23,7 @@ import yaml
 from grpc_health.v1 import health_pb2
 
 from gmflow.v1 import refiner_pb2_grpc
+from service.config import ServerConfig
 from tests.support import REPO_ROOT, ServerProcess, make_scenes, refine_request, scrape_metrics, wait_until
 from tests.test_deploy import dashboard_exprs, metric_names
 
@@ -124,7 +126,8 @@ def fleet(shipped_model_dir):
             for replica in replicas:
                 replica.wait_health(health_pb2.HealthCheckResponse.SERVING)
             config = Path(tmp) / "envoy.yaml"
-            upstreams = [f"--upstream={r.target}" for r in replicas]
+            upstreams = [f"--upstream={r.target}" for r in replicas] + [f"--health-port={r.health_port}"
+                                                                       for r in replicas]
             # Fast health checks for a short test; a long per-try timeout, so that only the kill
             # (not a slow, busy machine) makes Envoy retry.
             rendered = render_envoy("--discovery=STATIC", *upstreams, "--listen=127.0.0.1:0", "--admin=127.0.0.1:0",
@@ -203,6 +206,10 @@ def test_compose_rendering_balances_health_checks_and_retries_as_documented(tmp_
     assert "http2_protocol_options" in protocol["explicit_http_config"]
     (health_check,) = cluster["health_checks"]
     assert health_check["grpc_health_check"]["service_name"] == "gmflow.v1.PoseRefiner"
+    # Checked on the replicas' health port, which answers while a flood fills the serving port.
+    (locality,) = cluster["load_assignment"]["endpoints"]
+    (endpoint,) = locality["lb_endpoints"]
+    assert endpoint["endpoint"]["health_check_config"]["port_value"] == ServerConfig().health_port
     # A dying replica's calls (workers + queue) must all fit in the retry budget's floor.
     env = compose["services"]["refiner"]["environment"]
     replica_capacity = int(env["GMFLOW_WORKERS"]) + int(env["GMFLOW_QUEUE_SIZE"])
@@ -223,6 +230,10 @@ def test_render_refuses_unfilled_placeholders_and_names_in_static_clusters(tmp_p
     assert missing.returncode == 2 and "NOT_A_KNOWN_VALUE" in missing.stderr
     named = render_envoy("--discovery=STATIC", "--upstream=refiner:50051", output=tmp_path / "out.yaml")
     assert named.returncode == 2 and "IP addresses" in named.stderr
+    miscounted = render_envoy("--discovery=STATIC", "--upstream=127.0.0.1:1", "--upstream=127.0.0.1:2",
+                              "--upstream=127.0.0.1:3", "--health-port=4", "--health-port=5",
+                              output=tmp_path / "out.yaml")
+    assert miscounted.returncode == 2 and "--health-port given 2 times for 3 upstreams" in miscounted.stderr
 
 
 # ----------------------------------------------------------------------------- live fleet
@@ -246,6 +257,29 @@ def test_dashboard_envoy_metrics_exist(fleet):
                 if line and not line.startswith("#")}
     wanted = {name for expr in dashboard_exprs() for name in metric_names(expr) if name.startswith("envoy_")}
     assert wanted and not wanted - exported, sorted(wanted - exported)
+
+
+def test_envoy_health_checks_go_to_the_health_port(fleet, tmp_path):
+    """The same serving replicas, their health port given as a closed one: Envoy never finds
+    them healthy, so its checks ask --health-port, not the serving port."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        closed = s.getsockname()[1]
+    config = tmp_path / "envoy.yaml"
+    rendered = render_envoy("--discovery=STATIC", *[f"--upstream={r.target}" for r in fleet.replicas],
+                            f"--health-port={closed}", "--listen=127.0.0.1:0", "--admin=127.0.0.1:0",
+                            "--health-check-interval=0.5s", output=config)
+    assert rendered.returncode == 0, rendered.stderr
+    envoy = EnvoyProcess(config, tmp_path).start()
+    try:
+        checks = len(fleet.replicas) * 3
+        wait_until(lambda: envoy.counter("cluster.refiner.health_check.failure") >= checks, 30,
+                   f"{checks} failed health checks")
+        assert envoy.healthy_hosts() == 0
+        assert envoy.counter("cluster.refiner.health_check.success") == 0
+    finally:
+        envoy.stop()
+    assert fleet.envoy.healthy_hosts() == len(fleet.replicas)  # rendered with their real health ports
 
 
 def test_killing_a_replica_mid_run_loses_no_call(fleet, requests):
