@@ -129,7 +129,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("serve", help="run the gRPC server (flags override GMFLOW_* environment variables)")
     add_arguments(p)
-    p.add_argument("--port-file", default="", help="write '<grpc port> <metrics port> <health port>' here once bound (0: off)")
+    p.add_argument("--port-file", default="",
+                   help="write '<grpc port> <metrics port> <health port>' here once bound (0: off)")
     p.set_defaults(func=_cmd_serve)
 
     p = sub.add_parser("refine", help="refine one pose in an image file via a running server")

@@ -67,8 +67,9 @@ def check(target: str, service: str = "", timeout_s: float = 3.0, tls_ca: str = 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m service.healthprobe", description=__doc__.split("\n\n")[0])
-    p.add_argument("--target", default=default_target(), help="host:port (default 127.0.0.1:$GMFLOW_HEALTH_PORT, or :50052; "
-                   "with the health port off (-1), :$GMFLOW_PORT or :50051)")
+    p.add_argument("--target", default=default_target(),
+                   help="host:port (default 127.0.0.1:$GMFLOW_HEALTH_PORT, or :50052; "
+                        "with the health port off (-1), :$GMFLOW_PORT or :50051)")
     p.add_argument("--service", default="", help="health service name; '' = the whole server")
     p.add_argument("--timeout", type=float, default=3.0, help="seconds for the whole check")
     p.add_argument("--tls-ca", default="", help="PEM roots: the target speaks TLS")

@@ -18,7 +18,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from gmflow.v1 import refiner_pb2 as pb
 from gmflow.v1 import refiner_pb2_grpc as pb_grpc
-from service.server import EXTRA_THREADS
+from service.server import EXTRA_THREADS, HEALTH_THREADS
 from tests.support import REPO_ROOT, ServerProcess, wait_until
 
 SERVICE = "gmflow.v1.PoseRefiner"
@@ -85,6 +85,20 @@ def test_health_port_serves_health_and_nothing_else(small_server):
     with pytest.raises(grpc.RpcError) as err:
         small_server.health("no.such.Service", on_health_port=True)
     assert err.value.code() == grpc.StatusCode.NOT_FOUND
+
+
+def test_open_watches_do_not_hold_the_health_ports_threads(small_server):
+    """The health port has HEALTH_THREADS threads; Watch streams (Envoy and kubelet keep none,
+    but a client may) must not take them from the probes' Checks."""
+    with grpc.insecure_channel(f"127.0.0.1:{small_server.health_port}") as channel:
+        stub = health_pb2_grpc.HealthStub(channel)
+        watches = [stub.Watch(health_pb2.HealthCheckRequest(service=SERVICE)) for _ in range(3 * HEALTH_THREADS)]
+        try:
+            assert [next(watch).status for watch in watches] == [SERVING] * len(watches)
+            assert stub.Check(health_pb2.HealthCheckRequest(service=SERVICE), timeout=5).status == SERVING
+        finally:
+            for watch in watches:
+                watch.cancel()
 
 
 def test_health_port_off():
