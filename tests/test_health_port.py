@@ -45,10 +45,13 @@ def test_health_port_answers_while_a_flood_fills_the_main_port(small_server):
     proc = small_server
     with proc.channel() as channel:
         stub = health_pb2_grpc.HealthStub(channel)
-        watches = [stub.Watch(health_pb2.HealthCheckRequest(service="")) for _ in range(MAIN_PORT_LIMIT + 2)]
+        watches = []
         try:
-            for watch in watches[:MAIN_PORT_LIMIT]:
-                assert next(watch).status == SERVING  # admitted: each now holds an RPC slot
+            # One at a time, each admitted before the next opens (opened at once, gRPC admits
+            # them in any order), until they hold every RPC slot of the main port.
+            for _ in range(MAIN_PORT_LIMIT):
+                watches.append(stub.Watch(health_pb2.HealthCheckRequest(service="")))
+                assert next(watches[-1]).status == SERVING
 
             with pytest.raises(grpc.RpcError) as err:  # the main port's backstop refuses health too
                 stub.Check(health_pb2.HealthCheckRequest(service=SERVICE), timeout=5)
