@@ -48,9 +48,10 @@ def lb_endpoints(upstreams: list[str], health_ports: list[int]) -> str:
     if len(health_ports) not in (1, len(upstreams)):
         raise ValueError(f"--health-port given {len(health_ports)} times for {len(upstreams)} upstreams "
                          "(give it once for all, or once per --upstream)")
+    if len(health_ports) == 1:
+        health_ports = health_ports * len(upstreams)
     entries = []
-    for address, health_port in zip(upstreams, health_ports * len(upstreams) if len(health_ports) == 1
-                                    else health_ports):
+    for address, health_port in zip(upstreams, health_ports):
         host, port = split_host_port(address)
         endpoint: dict = {"address": {"socket_address": {"address": host, "port_value": port}}}
         if health_port:
