@@ -120,12 +120,9 @@ def _keepalive_options(cfg: ServerConfig) -> list[tuple[str, int]]:
 def _bind(server: grpc.Server, address: str, flag: str, creds: grpc.ServerCredentials | None = None) -> int:
     """Add a listening port; a port in use (or a bad host) is an OSError naming the flag."""
     try:
-        port = server.add_secure_port(address, creds) if creds else server.add_insecure_port(address)
-    except RuntimeError as exc:  # grpcio raises where older releases returned 0
+        return server.add_secure_port(address, creds) if creds else server.add_insecure_port(address)
+    except RuntimeError as exc:  # grpcio (>= 1.80, as pinned) raises on a failed bind
         raise OSError(f"could not bind {flag} {address}: is the port in use?") from exc
-    if port == 0:
-        raise OSError(f"could not bind {flag} {address}: is the port in use?")
-    return port
 
 
 def _start_health_server(cfg: ServerConfig, health_servicer: health.HealthServicer) -> tuple[grpc.Server, int]:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -323,3 +324,18 @@ def make_pki(directory: Path) -> Pki:
     rogue = _make_leaf(directory, "rogue-client", rogue_ca, "extendedKeyUsage=clientAuth\n")
     return Pki(ca_cert=ca[0], server_cert=server[0], server_key=server[1], client_cert=client[0],
                client_key=client[1], rogue_client_cert=rogue[0], rogue_client_key=rogue[1])
+
+
+def run_healthprobe(*args: str, env: dict[str, str] | None = None,
+                    timeout_s: float = 120.0) -> subprocess.CompletedProcess:
+    """``python -m service.healthprobe ARGS`` as the container runs it; ``env`` is added to
+    this process's environment (its default target comes from ``GMFLOW_HEALTH_PORT``)."""
+    return subprocess.run([sys.executable, "-m", "service.healthprobe", *args], capture_output=True, text=True,
+                          timeout=timeout_s, cwd=REPO_ROOT, env={**os.environ, **(env or {})})
+
+
+def closed_port() -> int:
+    """A loopback port nothing listens on (bound once by the kernel, then released)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]

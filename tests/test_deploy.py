@@ -8,7 +8,6 @@ import fnmatch
 import json
 import re
 import shlex
-import socket
 import subprocess
 import sys
 import tomllib
@@ -20,7 +19,7 @@ import yaml
 
 from gmflow.v1 import refiner_pb2
 from service.config import ServerConfig, config_from
-from tests.support import REPO_ROOT, make_scenes, refine_request, scrape_metrics
+from tests.support import REPO_ROOT, closed_port, make_scenes, refine_request, run_healthprobe, scrape_metrics
 
 DEPLOY = REPO_ROOT / "deploy"
 DOCKERFILE = REPO_ROOT / "Dockerfile"
@@ -411,28 +410,17 @@ def test_dashboard_queries_name_metrics_the_server_exports(server, demo_catalog)
 # ----------------------------------------------------------------------------- health probe
 
 
-def _probe(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "service.healthprobe", *args], capture_output=True, text=True,
-                          timeout=HANG_GUARD_S, cwd=REPO_ROOT)
-
-
-def _closed_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_healthprobe_exits_zero_on_a_serving_server(server):
     for service in (SERVICE_NAME, ""):
-        result = _probe("--target", server.target, "--service", service)
+        result = run_healthprobe("--target", server.target, "--service", service)
         assert result.returncode == 0, result.stderr
         assert "SERVING" in result.stdout
 
 
 def test_healthprobe_fails_on_unknown_service_and_closed_port(server):
-    unknown = _probe("--target", server.target, "--service", "no.such.Service")
+    unknown = run_healthprobe("--target", server.target, "--service", "no.such.Service")
     assert unknown.returncode == 1 and "NOT_FOUND" in unknown.stderr
-    closed = _probe("--target", f"127.0.0.1:{_closed_port()}", "--timeout", "2")
+    closed = run_healthprobe("--target", f"127.0.0.1:{closed_port()}", "--timeout", "2")
     assert closed.returncode == 1 and "UNAVAILABLE" in closed.stderr
 
 

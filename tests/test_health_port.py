@@ -9,8 +9,6 @@ server nothing else, so the test fills the limit without computing anything."""
 from __future__ import annotations
 
 import socket
-import subprocess
-import sys
 
 import grpc
 import pytest
@@ -18,21 +16,12 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from gmflow.v1 import refiner_pb2 as pb
 from gmflow.v1 import refiner_pb2_grpc as pb_grpc
-from service.server import EXTRA_THREADS, HEALTH_THREADS
-from tests.support import REPO_ROOT, ServerProcess, wait_until
+from service.server import EXTRA_THREADS, HEALTH_THREADS, SERVICE_NAME as SERVICE
+from tests.support import ServerProcess, run_healthprobe, wait_until
 
-SERVICE = "gmflow.v1.PoseRefiner"
 SERVING = health_pb2.HealthCheckResponse.SERVING
 WORKERS, QUEUE, MAX_STREAMS = 1, 1, 0
 MAIN_PORT_LIMIT = WORKERS + QUEUE + MAX_STREAMS + EXTRA_THREADS  # server.py's maximum_concurrent_rpcs
-HANG_GUARD_S = 30
-
-
-def _probe(env: dict[str, str], *args: str) -> subprocess.CompletedProcess:
-    """The container's HEALTHCHECK command, with its default target taken from ``env``."""
-    return subprocess.run([sys.executable, "-m", "service.healthprobe", "--timeout", "3", *args],
-                          capture_output=True, text=True, timeout=HANG_GUARD_S, cwd=REPO_ROOT,
-                          env={**env, "PYTHONPATH": str(REPO_ROOT)})
 
 
 @pytest.fixture(scope="module")
@@ -60,11 +49,11 @@ def test_health_port_answers_while_a_flood_fills_the_main_port(small_server):
             for service in ("", SERVICE):
                 assert proc.health(service, timeout_s=5, on_health_port=True) == SERVING
             # The probe the Dockerfile and compose run looks at the health port by default.
-            env = {"GMFLOW_HEALTH_PORT": str(proc.health_port), "PATH": "/usr/bin:/bin"}
-            default = _probe(env, "--service", SERVICE)
+            env = {"GMFLOW_HEALTH_PORT": str(proc.health_port)}
+            default = run_healthprobe("--service", SERVICE, "--timeout", "3", env=env)
             assert default.returncode == 0, default.stderr
             assert f"127.0.0.1:{proc.health_port}" in default.stdout
-            main = _probe(env, "--target", proc.target, "--service", SERVICE)
+            main = run_healthprobe("--target", proc.target, "--service", SERVICE, "--timeout", "3", env=env)
             assert main.returncode == 1 and "RESOURCE_EXHAUSTED" in main.stderr
         finally:
             for watch in watches:
@@ -112,7 +101,7 @@ def test_health_port_off():
 
 @pytest.mark.parametrize("flag", ["--health-port", "--port"])
 def test_a_port_in_use_is_a_clean_exit_naming_the_flag(flag):
-    with socket.socket() as taken:
+    with socket.socket() as taken:  # bound and listening: the port is in use
         taken.bind(("127.0.0.1", 0))
         taken.listen()
         busy = ServerProcess(flag, str(taken.getsockname()[1]), workers=1)
