@@ -30,13 +30,13 @@ class ShardClassicalRefiner:
     """
 
     def __init__(self, config: ClassicalConfig | None = None, max_meshes: int = 64) -> None:
-        from model_export.evaluate import ShardImages  # noqa: PLC0415
+        from model_export.evaluate import ShardArrays  # noqa: PLC0415
 
         self.config = config or ClassicalConfig()
         self.max_meshes = max_meshes
         self._refiner: ClassicalRefiner | None = None
         self._shapes: ShapeCache | None = None
-        self._images = ShardImages("the classical baseline")
+        self._images = ShardArrays("the classical baseline")
 
     def attach(self, data: dict[str, np.ndarray]) -> None:
         self._images.attach(data)

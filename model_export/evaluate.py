@@ -59,7 +59,8 @@ from service.pipeline import RefineTarget, prepare_rendered
 VISIBILITY_BINS = (("visib>=0.7", 0.7, 1.01), ("visib 0.4-0.7", 0.4, 0.7), ("visib<0.4", 0.0, 0.4))
 EVAL_KEYS = ("target", "source", "source_depth", "K_crop", "K", "pose_init", "pose_gt", "points", "diameter",
              "visib_fract", "shape_seed")
-OPTIONAL_EVAL_KEYS = ("symmetries", SCENE_DEPTH_KEY, "bop_obj_id")  # loaded when the first shard has them
+OPTIONAL_EVAL_KEYS = ("symmetries", "bop_obj_id")  # loaded when the first shard has them; the scene depth
+# and the full images are read one shard at a time (ShardArrays)
 VSD_DELTA_M = 0.015  # BOP19's visibility tolerance
 
 
@@ -133,12 +134,14 @@ class OnnxGMFlow:
         return poses, np.array([r.score for r in results])
 
 
-class ShardImages:
-    """The full camera images of a benchmark's shards, by global sample index, one shard in
-    memory at a time (all of synth-v1's would be ~550 MB)."""
+class ShardArrays:
+    """One per-sample array of a benchmark's shards that is too large to keep for every sample
+    (the full camera ``image``, ~550 MB for synth-v1; the ``scene_depth``, ~370 MB), by global
+    sample index, one shard in memory at a time."""
 
-    def __init__(self, user: str) -> None:
+    def __init__(self, user: str, key: str = "image") -> None:
         self.user = user  # who needs them, for the error message
+        self.key = key
         self._locations: list[tuple[str, int]] = []  # global sample index -> (shard path, index in shard)
         self._loaded: tuple[str, np.ndarray] | None = None
 
@@ -146,9 +149,9 @@ class ShardImages:
         self._locations = []
         for path in data["_shards"]:
             with np.load(str(path)) as shard:
-                if "image" not in shard.files:
-                    raise ValueError(f"{path} has no full images: {self.user} needs shards written with them "
-                                     "(python -m model_export.synth --split synth-v1)")
+                if self.key not in shard.files:
+                    raise ValueError(f"{path} has no {self.key!r}: {self.user} needs shards written with full "
+                                     "images (python -m model_export.synth --split synth-v1)")
                 count = len(shard["diameter"])
             self._locations += [(str(path), i) for i in range(count)]
 
@@ -158,8 +161,14 @@ class ShardImages:
         path, local = self._locations[index]
         if self._loaded is None or self._loaded[0] != path:
             with np.load(path) as shard:
-                self._loaded = (path, shard["image"])
+                self._loaded = (path, shard[self.key])
         return self._loaded[1][local]
+
+
+def has_scene_depth(data: dict[str, np.ndarray]) -> bool:
+    """Whether the benchmark's shards store the scene depth (VSD needs it), from the first one."""
+    with np.load(str(data["_shards"][0])) as shard:
+        return SCENE_DEPTH_KEY in shard.files
 
 
 class BenchmarkObjects:
@@ -199,7 +208,7 @@ class OnnxGMFlowPasses(OnnxGMFlow):
         self.polish_iterations = polish
         self.pipeline.catalog = self.catalog = BenchmarkObjects(objects)
         self.pipeline.renderers = RendererPool(self.model.spec.input_size, self.model.spec.input_size)
-        self.images = ShardImages("--passes")
+        self.images = ShardArrays("--passes")
 
     def attach(self, data: dict[str, np.ndarray]) -> None:
         self.images.attach(data)
@@ -303,7 +312,7 @@ def load_benchmark(folder: str | Path, limit: int = 0) -> dict[str, np.ndarray]:
     data = {k: np.concatenate(v) for k, v in parts.items()}
     if limit:
         data = {k: v[:limit] for k, v in data.items()}
-    # the classical baseline needs the full images; load them only then (they are large)
+    # the full images and the scene depth are large: ShardArrays reads them one shard at a time
     data["_shards"] = np.array([str(p) for p in shards])
     return data
 
@@ -437,13 +446,14 @@ def run(cfg: EvalConfig, progress: bool = True) -> SampleErrors:
     symmetric = np.zeros(n, dtype=bool)
     seconds = 0.0
     default_index = cfg.columns()[cfg.default_column]
-    vsd_scorer, vsd, vsd_note = None, None, ""
-    if SCENE_DEPTH_KEY not in data:
+    vsd_scorer, vsd, vsd_note, scene_depth = None, None, "", ShardArrays("VSD", SCENE_DEPTH_KEY)
+    if not has_scene_depth(data):
         vsd_note = "the set stores no scene depth"
     elif objects is None:
         vsd_note = "a BOP set needs --meshes (its models folder) for VSD"
     else:
-        height, width = data[SCENE_DEPTH_KEY].shape[1:3]
+        scene_depth.attach(data)
+        height, width = scene_depth[0].shape
         vsd_scorer = VsdScorer(objects, width, height)
         vsd = np.zeros((n, 2, len(metrics.BOP_VSD_TAUS)))
     for start in tqdm(range(0, n, cfg.batch_size), desc=f"eval {cfg.method}", disable=not progress):
@@ -476,7 +486,7 @@ def run(cfg: EvalConfig, progress: bool = True) -> SampleErrors:
                 mssd[i, c] = metrics.mssd(pose, gt, pts, syms)
                 mspd[i, c] = metrics.mspd(pose, gt, pts, K, syms)
             if vsd_scorer is not None:
-                vsd[i] = vsd_scorer.errors(object_id, ends, gt, K, decode_scene_depth(data[SCENE_DEPTH_KEY][i]),
+                vsd[i] = vsd_scorer.errors(object_id, ends, gt, K, decode_scene_depth(scene_depth[i]),
                                            float(data["diameter"][i]))
     for owner in (refiner, vsd_scorer):  # the classical baseline and VSD own GL renderers
         if owner is not None and hasattr(owner, "close"):

@@ -28,7 +28,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
-from model_export.evaluate import VISIBILITY_BINS, BenchmarkObjects, ProceduralObjects, ShardImages, load_benchmark
+from model_export.evaluate import VISIBILITY_BINS, BenchmarkObjects, ProceduralObjects, ShardArrays, load_benchmark
 from service import geometry as geo
 from service import metrics
 from service.classical import ClassicalRefiner, RigidObject, polish_config
@@ -73,7 +73,7 @@ class Passes:
         self.catalog = BenchmarkObjects(ProceduralObjects())
         size = self.model.spec.input_size
         self.pipeline = RefinementPipeline(self.model, catalog=self.catalog, renderers=RendererPool(size, size))
-        self.images = ShardImages("the probes")
+        self.images = ShardArrays("the probes")
         self.images.attach(data)
 
     def object_id(self, i: int) -> str:

@@ -44,12 +44,14 @@ def test_vsd_scorer_gives_zero_at_the_truth_and_one_for_a_disjoint_estimate(tiny
     data = ev.load_benchmark(tiny_set)
     objects = ev.ProceduralObjects()
     scorer = ev.VsdScorer(objects, 640, 480)
+    depth = ev.ShardArrays("the test", SCENE_DEPTH_KEY)
+    depth.attach(data)
     try:
         i = int(np.argmax(data["visib_fract"]))
         gt, K, d = data["pose_gt"][i].astype(np.float64), data["K"][i].astype(np.float64), float(data["diameter"][i])
         aside = make_pose(gt[:3, :3], gt[:3, 3] + [1.5 * d, 0, 0])  # no overlap with the truth
         errors = scorer.errors(int(data["shape_seed"][i]), [gt, aside], gt, K,
-                               decode_scene_depth(data[SCENE_DEPTH_KEY][i]), d)
+                               decode_scene_depth(depth[i]), d)
     finally:
         scorer.close()
     assert errors.shape == (2, len(metrics.BOP_VSD_TAUS))
