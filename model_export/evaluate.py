@@ -150,8 +150,8 @@ class ShardArrays:
         for path in data["_shards"]:
             with np.load(str(path)) as shard:
                 if self.key not in shard.files:
-                    raise ValueError(f"{path} has no {self.key!r}: {self.user} needs shards written with full "
-                                     "images (python -m model_export.synth --split synth-v1)")
+                    raise ValueError(f"{path} has no full-image data {self.key!r}: {self.user} needs shards written "
+                                     "with full images (python -m model_export.synth --split synth-v1)")
                 count = len(shard["diameter"])
             self._locations += [(str(path), i) for i in range(count)]
 

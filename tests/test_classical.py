@@ -141,5 +141,5 @@ def test_shard_adapter_refines_benchmark_samples(tmp_path) -> None:
 def test_shard_adapter_needs_full_images(tmp_path) -> None:
     path = tmp_path / "shard_00000.npz"
     np.savez(path, diameter=np.ones(2, dtype=np.float32))
-    with pytest.raises(ValueError, match="no full images"):
+    with pytest.raises(ValueError, match="no full-image data 'image'"):
         ShardClassicalRefiner().attach({"_shards": np.array([str(path)])})
