@@ -55,6 +55,7 @@ from model_export.synth import SCENE_DEPTH_KEY, decode_scene_depth
 from service import metrics
 from service.geometry import rotation_angle_deg
 from service.pipeline import RefineTarget, prepare_rendered
+from service.readout import READOUTS
 
 VISIBILITY_BINS = (("visib>=0.7", 0.7, 1.01), ("visib 0.4-0.7", 0.4, 0.7), ("visib<0.4", 0.0, 0.4))
 EVAL_KEYS = ("target", "source", "source_depth", "K_crop", "K", "pose_init", "pose_gt", "points", "diameter",
@@ -81,6 +82,7 @@ class EvalConfig:
     meshes: str = ""  # BOP sets: the dataset's models folder (VSD, exact symmetries); synth sets need none
     passes: int = 1  # gmflow/onnx: render-and-refine passes of default_iterations steps each
     polish: int = 0  # gmflow/onnx: classical polish iterations after the last pass
+    pose_readout: str = ""  # gmflow/onnx: service.readout.READOUTS; empty = the model manifest's
 
     @property
     def full_image_passes(self) -> bool:
@@ -110,13 +112,13 @@ class BatchRefiner(Protocol):
 class OnnxGMFlow:
     """The service's ONNX loop on benchmark crops."""
 
-    def __init__(self, model_dir: str, threads: int) -> None:
+    def __init__(self, model_dir: str, threads: int, pose_readout: str = "") -> None:
         from service.model import OnnxRefinerModel  # noqa: PLC0415
         from service.pipeline import RefinementPipeline  # noqa: PLC0415
 
         self.model = OnnxRefinerModel(model_dir, intra_op_threads=threads)
         # Crops and renders come with the benchmark: no catalog or renderer needed.
-        self.pipeline = RefinementPipeline(self.model, catalog=None, renderers=None)
+        self.pipeline = RefinementPipeline(self.model, catalog=None, renderers=None, pose_readout=pose_readout or None)
 
     def object_id(self, batch: dict[str, np.ndarray], i: int) -> str:
         return str(int(batch["shape_seed"][i]))
@@ -200,10 +202,10 @@ class OnnxGMFlowPasses(OnnxGMFlow):
     iterations) and after the polish instead of after each iteration."""
 
     def __init__(self, model_dir: str, threads: int, steps: int, objects: "ProceduralObjects | CatalogObjects",
-                 polish: int = 0) -> None:
+                 polish: int = 0, pose_readout: str = "") -> None:
         from service.rendering import RendererPool  # noqa: PLC0415
 
-        super().__init__(model_dir, threads)
+        super().__init__(model_dir, threads, pose_readout)
         self.steps = steps
         self.polish_iterations = polish
         self.pipeline.catalog = self.catalog = BenchmarkObjects(objects)
@@ -289,9 +291,11 @@ def make_refiner(cfg: EvalConfig, objects: "ProceduralObjects | CatalogObjects |
         if objects is None:
             raise ValueError("--passes and --polish render the objects again: a BOP set needs --meshes "
                              "(its models folder)")
-        return OnnxGMFlowPasses(cfg.model, cfg.threads, cfg.default_iterations, objects, cfg.polish)
+        return OnnxGMFlowPasses(cfg.model, cfg.threads, cfg.default_iterations, objects, cfg.polish, cfg.pose_readout)
+    if cfg.pose_readout and cfg.backend != "onnx":
+        raise ValueError("--pose-readout applies to --backend onnx (the service's loop) only")
     if cfg.backend == "onnx":
-        return OnnxGMFlow(cfg.model, cfg.threads)
+        return OnnxGMFlow(cfg.model, cfg.threads, cfg.pose_readout)
     if cfg.backend == "torch":
         return TorchGMFlow(cfg.checkpoint or str(Path(cfg.model) / "checkpoint.pt"), cfg.threads)
     raise ValueError(f"unknown backend {cfg.backend!r}")
@@ -539,7 +543,8 @@ def summarize(err: SampleErrors, cfg: EvalConfig) -> dict:
             ar["AR"] = float(np.mean([ar["AR_VSD"], ar["AR_MSSD"], ar["AR_MSPD"]]))
         bop[label] = {k: round(v, 2) for k, v in ar.items()}
     return {
-        "name": cfg.name or f"{cfg.method}" + (f"/{cfg.backend}" if cfg.method == "gmflow" else ""),
+        "name": cfg.name or f"{cfg.method}" + (f"/{cfg.backend}" if cfg.method == "gmflow" else "")
+        + (f" ({readout} readout)" if (readout := pose_readout_of(cfg)) not in ("", "head") else ""),
         "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
         "samples": int(len(err.diameter)),
         "objects": int(len(np.unique(err.object_id))),
@@ -625,6 +630,16 @@ def write_bop_csv(path: Path, err: SampleErrors, scene_id: int = 0) -> None:
             f.write(f"{scene_id},{i},{int(err.object_id[i])},{err.score[i]:.5f},{r},{t},{err.seconds:.5f}\n")
 
 
+def pose_readout_of(cfg: EvalConfig) -> str:
+    """The readout the service's loop uses in this evaluation ('' where there is no such loop)."""
+    if cfg.method != "gmflow" or cfg.backend != "onnx":
+        return ""
+    if cfg.pose_readout:
+        return cfg.pose_readout
+    manifest = json.loads((Path(cfg.model) / "manifest.json").read_text())
+    return str(manifest.get("pose_readout", "head"))
+
+
 def evaluate(cfg: EvalConfig, progress: bool = True, command: str = "") -> dict:
     if cfg.default_iterations not in cfg.iterations:
         raise ValueError(f"--default-iterations {cfg.default_iterations} must be one of --iterations")
@@ -635,6 +650,7 @@ def evaluate(cfg: EvalConfig, progress: bool = True, command: str = "") -> dict:
         f"-{cfg.backend}" if cfg.method == "gmflow" else "")
     suffix += f"-passes{cfg.passes}" if cfg.passes > 1 else ""
     suffix += f"-polish{cfg.polish}" if cfg.polish else ""
+    suffix += f"-{cfg.pose_readout.replace('_', '-')}" if cfg.pose_readout else ""
     out = Path(cfg.out or Path(cfg.model) / f"eval-{Path(cfg.data).name}{suffix}")
     out.mkdir(parents=True, exist_ok=True)
     (out / "report.json").write_text(json.dumps(report, indent=1))
@@ -670,12 +686,14 @@ def main(argv: list[str] | None = None) -> None:
                         help="render-and-refine passes of --default-iterations steps (gmflow/onnx; needs full images)")
     parser.add_argument("--polish", type=int, default=0,
                         help="classical polish iterations after the last pass (gmflow/onnx; needs full images)")
+    parser.add_argument("--pose-readout", choices=READOUTS, default=None,
+                        help="which pose each step reports (gmflow/onnx; default: the model manifest's pose_readout)")
     args = parser.parse_args(argv)
     cfg = EvalConfig(data=args.data, model=args.model, method=args.method, backend=args.backend,
                      checkpoint=args.checkpoint, iterations=tuple(int(x) for x in args.iterations.split(",")),
                      default_iterations=args.default_iterations, batch_size=args.batch_size, limit=args.limit,
                      threads=args.threads, out=args.out, name=args.name, meshes=args.meshes, passes=args.passes,
-                     polish=args.polish)
+                     polish=args.polish, pose_readout=args.pose_readout or "")
     report = evaluate(cfg, command="python -m model_export.evaluate " + " ".join(argv if argv is not None else sys.argv[1:]))
     print(markdown(report))
     print(f"wrote {report['out']}")

@@ -23,6 +23,7 @@ import torch
 
 from model_export.network import GMFlow, GMFlowConfig
 from model_export.train import model_from_checkpoint
+from service.readout import READOUTS, check_readout
 
 OPSET = 17  # grid_sample needs >= 16
 MANIFEST_VERSION = 1
@@ -92,7 +93,8 @@ def _tensor_spec(name: str, t: torch.Tensor, dynamic: dict[int, str]) -> dict:
     return {"name": name, "shape": shape, "dtype": "float32"}
 
 
-def export(checkpoint: Path, out: Path, default_iterations: int = 4, benchmark: bool = True) -> dict:
+def export(checkpoint: Path, out: Path, default_iterations: int = 4, benchmark: bool = True,
+           pose_readout: str = "head") -> dict:
     import onnx  # noqa: PLC0415
 
     model, ckpt = model_from_checkpoint(checkpoint)
@@ -129,6 +131,7 @@ def export(checkpoint: Path, out: Path, default_iterations: int = 4, benchmark: 
         "normalisation": "RGB float32 in [0, 255], NCHW; scaled to [-1, 1] inside the graph",
         "render_geometry": "(mask, relative depth in crop widths) = service.geometry.source_geometry",
         "pose_update": "service.geometry.apply_pose_update (CosyPose: 6D rotation, v_x, v_y in crop px, log v_z)",
+        "pose_readout": check_readout(pose_readout),  # service.readout: which pose each step reports
         "default_iterations": default_iterations,
         "crop_scale": 1.2,
         "opset": OPSET,
@@ -183,9 +186,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--checkpoint", type=Path, required=True)
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--iterations", type=int, default=4, help="default iterations recorded in the manifest")
+    parser.add_argument("--pose-readout", choices=READOUTS, default="head",
+                        help="which pose each step reports (service.readout); measure with gmflow eval --pose-readout")
     parser.add_argument("--no-benchmark", action="store_true")
     args = parser.parse_args(argv)
-    manifest = export(args.checkpoint, args.out, args.iterations, benchmark=not args.no_benchmark)
+    manifest = export(args.checkpoint, args.out, args.iterations, benchmark=not args.no_benchmark,
+                      pose_readout=args.pose_readout)
     print(json.dumps({k: manifest[k] for k in ("name", "sha256")} | {"benchmark": manifest.get("benchmark")}, indent=1))
 
 

@@ -21,6 +21,7 @@ import torch
 
 from model_export.export import export
 from model_export.train import load_checkpoint
+from service.readout import READOUTS
 
 
 def strip_checkpoint(src: Path, dst: Path) -> dict:
@@ -68,11 +69,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--checkpoint", type=Path, default=None, help="default: <run>/last.pt")
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--iterations", type=int, default=4, help="default iterations recorded in the manifest")
+    parser.add_argument("--pose-readout", choices=READOUTS, default="head", help="recorded in the manifest (service.readout)")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     shipped = args.out / "checkpoint.pt"
     slim = strip_checkpoint(args.checkpoint or args.run / "last.pt", shipped)
-    manifest = export(shipped, args.out, args.iterations, benchmark=True)
+    manifest = export(shipped, args.out, args.iterations, benchmark=True, pose_readout=args.pose_readout)
     if (args.run / "metrics.csv").exists():
         shutil.copy(args.run / "metrics.csv", args.out / "training_metrics.csv")
         plot_curve(args.out / "training_metrics.csv", args.out / "training_curve.png")

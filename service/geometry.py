@@ -249,6 +249,17 @@ class CoarseFlowProjector:
         coarse = total / np.maximum(self.count, 1)[:, None] / self.stride
         return coarse.reshape(*self.grid_shape, 2).astype(np.float32)
 
+    def cell_correspondences(self, coarse_flow: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """2D-3D correspondences that a coarse flow (2, H/s, W/s), in coarse pixels, from this
+        render to the target) implies: for every rendered cell its mean object-frame point
+        (C, 3) and the target-crop pixel (C, 2) its mean render pixel moves to."""
+        cells = self.count.size
+        keep = self.count > 0
+        mean = lambda values: np.bincount(self.cell, weights=values, minlength=cells)[keep] / self.count[keep]
+        points = np.stack([mean(self.points[:, i]) for i in range(3)], axis=-1)
+        pixels = np.stack([mean(self.pixels[:, i]) for i in range(2)], axis=-1)
+        return points, pixels + coarse_flow.reshape(2, -1).T[keep] * self.stride
+
 
 # ----------------------------------------------------------------------------- pose update
 

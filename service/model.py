@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from service.errors import ModelError
+from service.readout import check_readout
 
 log = logging.getLogger(__name__)
 
@@ -25,6 +26,7 @@ class ModelSpec:
     default_iterations: int
     crop_scale: float
     shape_constraint: bool
+    pose_readout: str  # service.readout.READOUTS: which pose each step reports
     encoder_outputs: tuple[str, ...]
     step_inputs: tuple[str, ...]
     step_outputs: tuple[str, ...]
@@ -81,6 +83,7 @@ class OnnxRefinerModel:
             name=m["name"], input_size=int(m["input_size"]), flow_stride=int(m.get("flow_stride", 8)),
             default_iterations=int(m["default_iterations"]), crop_scale=float(m.get("crop_scale", 1.2)),
             shape_constraint=bool(m["model_config"].get("shape_constraint", True)),
+            pose_readout=self._readout(m.get("pose_readout", "head"), manifest_path),
             encoder_outputs=tuple(o["name"] for o in m["encoder"]["outputs"]),
             step_inputs=tuple(i["name"] for i in m["step"]["inputs"]),
             step_outputs=tuple(o["name"] for o in m["step"]["outputs"]),
@@ -88,6 +91,13 @@ class OnnxRefinerModel:
         )
         log.info("loaded model %s from %s (providers %s, %d intra-op threads)", self.spec.name, self.dir, wanted,
                  intra_op_threads)
+
+    @staticmethod
+    def _readout(name: object, manifest_path: Path) -> str:
+        try:
+            return check_readout(str(name))
+        except ValueError as exc:
+            raise ModelError(f"{manifest_path}: {exc}") from exc
 
     def encode(self, target: np.ndarray, render: np.ndarray, render_geometry: np.ndarray) -> dict[str, np.ndarray]:
         """target/render (B, 3, S, S) float32 in [0, 255]; render_geometry (B, 2, S, S)."""

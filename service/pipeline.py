@@ -28,6 +28,7 @@ from service.catalog import ObjectCatalog
 from service.classical import ClassicalConfig, ClassicalRefiner, RigidObject, polish_config
 from service.errors import InvalidArgument
 from service.model import OnnxRefinerModel
+from service.readout import FLOW_PNP_FIRST_STEP, check_readout, flow_pnp_pose
 from service.rendering import FIXED_LIGHTING, RendererPool, SceneItem
 
 # Score = exp(-consistency / SCORE_SCALE_PX): consistency is the mean disagreement (crop pixels)
@@ -102,8 +103,11 @@ def prepare_rendered(target: RefineTarget, K_crop: np.ndarray, target_crop: np.n
 
 class RefinementPipeline:
     def __init__(self, model: OnnxRefinerModel, catalog: ObjectCatalog, renderers: RendererPool,
-                 polish_renderers: RendererPool | None = None, polish: ClassicalConfig | None = None) -> None:
+                 polish_renderers: RendererPool | None = None, polish: ClassicalConfig | None = None,
+                 pose_readout: str | None = None) -> None:
         self.model = model
+        # which pose each step reports (service.readout); None = the model manifest's
+        self.pose_readout = check_readout(pose_readout or model.spec.pose_readout)
         self.catalog = catalog
         self.renderers = renderers
         self.size = model.spec.input_size
@@ -252,7 +256,8 @@ class RefinementPipeline:
         b = len(prepared)
         hc = self.size // self.model.spec.flow_stride
         flow = np.zeros((b, 2, hc, hc), dtype=np.float32)
-        poses = [p.target.initial_pose.copy() for p in prepared]
+        poses = [p.target.initial_pose.copy() for p in prepared]  # the head's: they drive the loop
+        reported = [pose.copy() for pose in poses]  # the readout's (the head's unless flow_pnp)
         traces: list[list[np.ndarray]] = [[] for _ in prepared]
         flow_inter = flow
         pose_flows: list[np.ndarray | None] = [None] * b  # coarse flow induced by the current pose
@@ -266,8 +271,10 @@ class RefinementPipeline:
                 next_flow = np.empty_like(flow)
                 for i, p in enumerate(prepared):
                     poses[i] = geo.apply_pose_update(poses[i], out["rot6d"][i], out["trans_update"][i], p.K_crop)
+                    if return_trace or k == iterations - 1:
+                        reported[i] = self._read_out(p, flow_inter[i], poses[i], k + 1)
                     if return_trace:
-                        traces[i].append(poses[i].copy())
+                        traces[i].append(reported[i].copy())
                     if self.model.spec.shape_constraint or k == iterations - 1:
                         # (after the last step this is the score's reference, not a query)
                         pose_flows[i] = p.projector.coarse_flow(poses[i])
@@ -279,8 +286,14 @@ class RefinementPipeline:
                 consistency = (coarse_flow_consistency(flow_inter[i], pose_flows[i], p.projector.coarse_mask,
                                                        p.projector.stride) if iterations else float("nan"))
                 score = score_from_consistency(consistency)
-                results.append(RefinementResult(p.target.object_id, poses[i], traces[i], score, consistency))
+                results.append(RefinementResult(p.target.object_id, reported[i], traces[i], score, consistency))
         return results, times, iterations
+
+    def _read_out(self, p: PreparedObject, flow_inter: np.ndarray, head_pose: np.ndarray, step: int) -> np.ndarray:
+        """The pose that step ``step`` (1-based) reports (service.readout)."""
+        if self.pose_readout == "flow_pnp" and step >= FLOW_PNP_FIRST_STEP:
+            return flow_pnp_pose(p.projector, flow_inter, p.K_crop, head_pose, self.size)[0]
+        return head_pose.copy()
 
 
 def flow_consistency(p: PreparedObject, pose: np.ndarray, flow_inter: np.ndarray, stride: int) -> float:

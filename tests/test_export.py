@@ -68,6 +68,7 @@ def test_manifest_has_the_fields_the_runtime_and_users_need(exported):
     assert shapes["gmc_g"] == ["batch", cfg.gmc_dim] and shapes["trans_update"] == ["batch", 3]
     assert all(t["dtype"] == "float32" for part in ("encoder", "step") for kind in ("inputs", "outputs")
                for t in manifest[part][kind])
+    assert manifest["pose_readout"] == "head"  # the paper's; flow_pnp only where it was measured better
 
 
 def test_manifest_sha256_values_match_the_files(exported):

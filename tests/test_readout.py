@@ -1,0 +1,113 @@
+"""The flow-PnP pose readout (service.readout) and how the pipeline and the model use it."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from service import geometry as geo
+from service.errors import ModelError
+from service.model import OnnxRefinerModel
+from service.readout import FLOW_PNP_FIRST_STEP, flow_pnp_pose
+from tests.support import model_dir
+
+SIZE = 128
+K_CROP = np.array([[280.0, 0.0, 63.5], [0.0, 280.0, 63.5], [0.0, 0.0, 1.0]])
+
+
+def bumpy_render(pose0: np.ndarray) -> geo.CoarseFlowProjector:
+    """A render at ``pose0`` of a non-planar surface (a dome over a disc of 40 px radius)."""
+    v, u = np.mgrid[0:SIZE, 0:SIZE].astype(np.float64)
+    r2 = ((u - 63.5) ** 2 + (v - 63.5) ** 2) / 40.0 ** 2
+    depth = np.where(r2 < 1.0, pose0[2, 3] - 0.05 * np.sqrt(np.clip(1.0 - r2, 0.0, 1.0)), 0.0)
+    return geo.CoarseFlowProjector(geo.backproject_depth(depth, K_CROP, pose0), depth > 0, K_CROP)
+
+
+@pytest.fixture
+def poses() -> tuple[np.ndarray, np.ndarray]:
+    pose0 = geo.make_pose(geo.euler_to_matrix(np.radians([10.0, -20.0, 5.0])), [0.01, -0.02, 0.6])
+    true = geo.make_pose(geo.euler_to_matrix(np.radians([13.0, -17.0, 4.0])), [0.02, -0.015, 0.64])
+    return pose0, true
+
+
+def test_the_fit_recovers_the_pose_that_induced_the_flow(poses):
+    pose0, true = poses
+    projector = bumpy_render(pose0)
+    flow = projector.coarse_flow(true).transpose(2, 0, 1)  # (2, 16, 16) coarse pixels
+    fitted, share = flow_pnp_pose(projector, flow, K_CROP, pose0, SIZE)
+    assert share > 0.95
+    # the cell means make the fit approximate (mean of projections, not projection of the mean)
+    assert np.abs(fitted[:3, 3] - true[:3, 3]).max() < 2e-3
+    assert geo.rotation_angle_deg(fitted[:3, :3], true[:3, :3]) < 0.5
+    # while the starting pose was 4 cm and ~4 degrees off
+    assert np.abs(pose0[:3, 3] - true[:3, 3]).max() > 0.03
+
+
+def test_the_fit_ignores_cells_whose_flow_is_wrong(poses):
+    """RANSAC: a quarter of the cells (the GMC's guesses for occluded parts, say) moved far away."""
+    pose0, true = poses
+    projector = bumpy_render(pose0)
+    flow = projector.coarse_flow(true).transpose(2, 0, 1).copy()
+    rng = np.random.default_rng(0)
+    rows, cols = np.nonzero(projector.coarse_mask)
+    wrong = rng.choice(len(rows), size=len(rows) // 4, replace=False)
+    flow[:, rows[wrong], cols[wrong]] += rng.uniform(3.0, 6.0, size=(2, len(wrong)))  # 24-48 crop px
+    fitted, share = flow_pnp_pose(projector, flow, K_CROP, pose0, SIZE)
+    assert 0.6 < share < 0.8
+    assert np.abs(fitted[:3, 3] - true[:3, 3]).max() < 3e-3
+
+
+def test_too_few_cells_give_back_the_heads_pose(poses):
+    pose0, true = poses
+    depth = np.zeros((SIZE, SIZE))
+    depth[64:72, 64:80] = 0.6  # two coarse cells
+    projector = geo.CoarseFlowProjector(geo.backproject_depth(depth, K_CROP, pose0), depth > 0, K_CROP)
+    fitted, share = flow_pnp_pose(projector, projector.coarse_flow(true).transpose(2, 0, 1), K_CROP, pose0, SIZE)
+    assert share == 0.0
+    np.testing.assert_array_equal(fitted, pose0)
+
+
+def test_a_manifest_naming_an_unknown_readout_is_refused(tmp_path):
+    folder = tmp_path / "model"
+    shutil.copytree(model_dir(), folder, ignore=shutil.ignore_patterns("eval-*", "*.pt", "*.png", "*.csv"))
+    manifest = json.loads((folder / "manifest.json").read_text())
+    manifest["pose_readout"] = "ouija"
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ModelError, match="pose readout 'ouija'"):
+        OnnxRefinerModel(folder)
+
+
+def test_the_shipped_models_name_their_readout():
+    """The default model keeps the head's pose; the 256² model reports the fit (measured on
+    synth-v1: 64.3 against 59.5 % at N = 4, models/gmflow-small-256/paired-head-vs-flow-pnp.md)."""
+    assert OnnxRefinerModel(model_dir()).spec.pose_readout in ("head", "flow_pnp")
+    manifest = json.loads((model_dir().parent / "gmflow-small-256" / "manifest.json").read_text())
+    assert manifest["pose_readout"] == "flow_pnp"
+
+
+def test_the_readout_changes_what_is_reported_not_the_loop(tmp_path):
+    """Through the evaluation on a tiny synth set: step 1 reports the head's pose under both
+    readouts, and the loop (driven by the head) gives the same score; later steps differ."""
+    from dataclasses import replace
+
+    from model_export import evaluate as ev
+    from model_export.synth import synth_v1_config, write_shard
+
+    size = json.loads((model_dir() / "manifest.json").read_text())["input_size"]
+    write_shard((replace(synth_v1_config(), num_shapes=2, crop_size=size), 99, 0, 4, str(tmp_path), False))
+    data = ev.load_benchmark(tmp_path)
+    batch = {k: v for k, v in data.items() if k != "_shards"}
+    traces = {}
+    for readout in ("head", "flow_pnp"):
+        refiner = ev.OnnxGMFlow(str(model_dir()), threads=1, pose_readout=readout)
+        results, _, _ = refiner.pipeline.iterate(refiner.prepared(batch), 3, return_trace=True)
+        traces[readout] = results
+    for head, fit in zip(traces["head"], traces["flow_pnp"]):
+        for k in range(FLOW_PNP_FIRST_STEP - 1):
+            np.testing.assert_array_equal(head.trace[k], fit.trace[k])
+        assert head.score == fit.score
+        np.testing.assert_array_equal(fit.pose, fit.trace[-1])
+    assert any(not np.allclose(h.pose, f.pose) for h, f in zip(traces["head"], traces["flow_pnp"]))
