@@ -250,9 +250,9 @@ class CoarseFlowProjector:
         return coarse.reshape(*self.grid_shape, 2).astype(np.float32)
 
     def cell_correspondences(self, coarse_flow: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """2D-3D correspondences that a coarse flow (2, H/s, W/s), in coarse pixels, from this
-        render to the target) implies: for every rendered cell its mean object-frame point
-        (C, 3) and the target-crop pixel (C, 2) its mean render pixel moves to."""
+        """The 2D-3D correspondences that a coarse flow ((2, H/s, W/s), coarse pixels, from
+        this render to the target) implies: for every rendered cell its mean object-frame point
+        (C, 3) and the target-crop pixel (C, 2) that its mean render pixel moves to."""
         cells = self.count.size
         keep = self.count > 0
         mean = lambda values: np.bincount(self.cell, weights=values, minlength=cells)[keep] / self.count[keep]
