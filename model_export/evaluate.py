@@ -281,6 +281,8 @@ class InitialPoses:
 def make_refiner(cfg: EvalConfig, objects: "ProceduralObjects | CatalogObjects | None" = None) -> BatchRefiner:
     if cfg.full_image_passes and (cfg.method != "gmflow" or cfg.backend != "onnx"):
         raise ValueError("--passes and --polish apply to --method gmflow --backend onnx (the service's loop) only")
+    if cfg.pose_readout and (cfg.method != "gmflow" or cfg.backend != "onnx"):
+        raise ValueError("--pose-readout applies to --method gmflow --backend onnx (the service's loop) only")
     if cfg.method == "init":
         return InitialPoses()
     if cfg.method == "classical":
@@ -292,8 +294,6 @@ def make_refiner(cfg: EvalConfig, objects: "ProceduralObjects | CatalogObjects |
             raise ValueError("--passes and --polish render the objects again: a BOP set needs --meshes "
                              "(its models folder)")
         return OnnxGMFlowPasses(cfg.model, cfg.threads, cfg.default_iterations, objects, cfg.polish, cfg.pose_readout)
-    if cfg.pose_readout and cfg.backend != "onnx":
-        raise ValueError("--pose-readout applies to --backend onnx (the service's loop) only")
     if cfg.backend == "onnx":
         return OnnxGMFlow(cfg.model, cfg.threads, cfg.pose_readout)
     if cfg.backend == "torch":

@@ -12,7 +12,7 @@ from service import geometry as geo
 from service.errors import ModelError
 from service.model import OnnxRefinerModel
 from service.readout import FLOW_PNP_FIRST_STEP, flow_pnp_pose
-from tests.support import model_dir
+from tests.support import REPO_ROOT, model_dir
 
 SIZE = 128
 K_CROP = np.array([[280.0, 0.0, 63.5], [0.0, 280.0, 63.5], [0.0, 0.0, 1.0]])
@@ -80,12 +80,20 @@ def test_a_manifest_naming_an_unknown_readout_is_refused(tmp_path):
         OnnxRefinerModel(folder)
 
 
-def test_the_shipped_models_name_their_readout():
-    """The default model keeps the head's pose; the 256² model reports the fit (measured on
-    synth-v1: 64.3 against 59.5 % at N = 4, models/gmflow-small-256/paired-head-vs-flow-pnp.md)."""
-    assert OnnxRefinerModel(model_dir()).spec.pose_readout in ("head", "flow_pnp")
-    manifest = json.loads((model_dir().parent / "gmflow-small-256" / "manifest.json").read_text())
-    assert manifest["pose_readout"] == "flow_pnp"
+@pytest.mark.parametrize("name, readout", [("gmflow-small", "head"), ("gmflow-small-192", "head"),
+                                            ("gmflow-small-256", "flow_pnp")])
+def test_the_shipped_models_name_their_readout(name, readout):
+    """flow_pnp only where it was measured better (256²: 64.3 against 59.5 % at N = 4,
+    models/gmflow-small-256/paired-head-vs-flow-pnp.md; 128²: 51.7 against 50.7 %)."""
+    assert OnnxRefinerModel(REPO_ROOT / "models" / name).spec.pose_readout == readout
+
+
+def test_evaluate_refuses_a_readout_where_there_is_no_loop():
+    from model_export import evaluate as ev
+
+    for method in ("init", "classical"):
+        with pytest.raises(ValueError, match="--pose-readout"):
+            ev.make_refiner(ev.EvalConfig(method=method, pose_readout="flow_pnp"))
 
 
 def test_the_readout_changes_what_is_reported_not_the_loop(tmp_path):
