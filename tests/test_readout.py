@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import shutil
 
+import cv2
 import numpy as np
 import pytest
 
@@ -58,6 +59,10 @@ def test_the_fit_ignores_cells_whose_flow_is_wrong(poses):
     fitted, share = flow_pnp_pose(projector, flow, K_CROP, pose0, SIZE)
     assert 0.6 < share < 0.8
     assert np.abs(fitted[:3, 3] - true[:3, 3]).max() < 3e-3
+    # OpenCV's RANSAC seeds its own generator per call: the same request gives the same pose
+    cv2.setRNGSeed(12345)
+    again, _ = flow_pnp_pose(projector, flow, K_CROP, pose0, SIZE)
+    np.testing.assert_array_equal(again, fitted)
 
 
 def test_too_few_cells_give_back_the_heads_pose(poses):
