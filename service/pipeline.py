@@ -28,7 +28,7 @@ from service.catalog import ObjectCatalog
 from service.classical import ClassicalConfig, ClassicalRefiner, RigidObject, polish_config
 from service.errors import InvalidArgument
 from service.model import OnnxRefinerModel
-from service.readout import FLOW_PNP_FIRST_STEP, check_readout, flow_pnp_pose
+from service.readout import FLOW_PNP_FIRST_STEP, check_readout, flow_pnp_pose, visible_cells
 from service.rendering import FIXED_LIGHTING, RendererPool, SceneItem
 
 # Score = exp(-consistency / SCORE_SCALE_PX): consistency is the mean disagreement (crop pixels)
@@ -257,7 +257,7 @@ class RefinementPipeline:
         hc = self.size // self.model.spec.flow_stride
         flow = np.zeros((b, 2, hc, hc), dtype=np.float32)
         poses = [p.target.initial_pose.copy() for p in prepared]  # the head's: they drive the loop
-        reported = [pose.copy() for pose in poses]  # the readout's (the head's unless flow_pnp)
+        reported = [pose.copy() for pose in poses]  # the readout's (service.readout)
         traces: list[list[np.ndarray]] = [[] for _ in prepared]
         flow_inter = flow
         pose_flows: list[np.ndarray | None] = [None] * b  # coarse flow induced by the current pose
@@ -291,9 +291,11 @@ class RefinementPipeline:
 
     def _read_out(self, p: PreparedObject, flow_inter: np.ndarray, head_pose: np.ndarray, step: int) -> np.ndarray:
         """The pose that step ``step`` (1-based) reports (service.readout)."""
-        if self.pose_readout == "flow_pnp" and step >= FLOW_PNP_FIRST_STEP:
-            return flow_pnp_pose(p.projector, flow_inter, p.K_crop, head_pose, self.size)[0]
-        return head_pose.copy()
+        if self.pose_readout == "head" or step < FLOW_PNP_FIRST_STEP:
+            return head_pose.copy()
+        cells = (visible_cells(p.projector, flow_inter, p.render_rgb, p.target_crop)
+                 if self.pose_readout == "flow_pnp_visible" else None)
+        return flow_pnp_pose(p.projector, flow_inter, p.K_crop, head_pose, self.size, cells)[0]
 
 
 def flow_consistency(p: PreparedObject, pose: np.ndarray, flow_inter: np.ndarray, stride: int) -> float:

@@ -10,6 +10,14 @@ pose, from the second step on (after one step the flow is too coarse: 22.0 again
 N = 1), and falls back to the head's pose when the fit fails.  The head's pose still drives the
 loop (the next step's query flow), as in training: feeding the fit back measured worse
 (`scripts/flow_pnp_probe.py`).  The model's manifest names its readout (``pose_readout``).
+
+Where the object is partly hidden, the hidden cells' flow is the GMC's guess, consistent
+enough with a rigid motion for RANSAC to keep it, but biased, so the fit inherits the head's
+error there.  ``flow_pnp_visible`` fits only the cells that the image confirms: those whose
+rendered pixels, moved by f_inter, land on target pixels of the same texture (zero-mean
+normalised cross-correlation over the cell, all three channels, so the render's fixed
+lighting against the scene's does not matter).  An occluder or a wrong flow breaks the
+correlation; where too few cells pass (a textureless object, say) it fits every cell.
 """
 
 from __future__ import annotations
@@ -19,28 +27,79 @@ import numpy as np
 
 from service import geometry as geo
 
-READOUTS = ("head", "flow_pnp")
+READOUTS = ("head", "flow_pnp", "flow_pnp_visible")
 # RANSAC inlier threshold as a share of the crop side: 4 px at 256², 2 px at 128² (one
 # coarse cell is 8 px; f_inter's L1 error is ~5-6 px at 256²).
 RANSAC_THRESHOLD_CROP_FRACTION = 1.0 / 64
 MIN_CORRESPONDENCES = 6
 FLOW_PNP_FIRST_STEP = 2  # 1-based: the first step whose pose flow_pnp reports
+# flow_pnp_visible: a cell counts as seen where its render-target correlation exceeds this
+VISIBLE_NCC_THRESHOLD = 0.7
+MIN_VISIBLE_CELLS = 24  # fewer confirmed cells: fit every cell, as flow_pnp does
+_REMAP_COLUMNS = 128  # cv2.remap wants maps under 32767 rows: sample M pixels as (M/128, 128)
 
 
 def check_readout(name: str) -> str:
+    """``name`` if it is one of READOUTS (else ValueError)."""
     if name not in READOUTS:
         raise ValueError(f"pose readout {name!r}: expected one of {', '.join(READOUTS)}")
     return name
 
 
+def cell_render_target_ncc(projector: geo.CoarseFlowProjector, flow_inter: np.ndarray,
+                           render_rgb: np.ndarray, target_crop: np.ndarray) -> np.ndarray:
+    """(C,) for every rendered cell, in ``cell_correspondences`` order: the normalised
+    cross-correlation between the cell's rendered pixels and the target crop sampled where
+    ``flow_inter`` ((2, H/s, W/s), coarse pixels, bilinearly upsampled) moves them.  Each
+    channel is centred on its own cell mean; the three channels share one normalisation.
+    1 = the same texture, ~0 = unrelated (an occluder, the background, a wrong flow, or a
+    cell without texture)."""
+    size = render_rgb.shape[0]
+    stride = projector.stride
+    dense = cv2.resize(np.ascontiguousarray(flow_inter.transpose(1, 2, 0)) * stride, (size, size),
+                       interpolation=cv2.INTER_LINEAR)  # (S, S, 2) crop pixels
+    cols, rows = projector.pixels[:, 0].astype(np.intp), projector.pixels[:, 1].astype(np.intp)
+    n = len(cols)
+    pad = (-n) % _REMAP_COLUMNS
+    as_map = lambda values: np.concatenate([values, np.zeros(pad, np.float32)]).reshape(-1, _REMAP_COLUMNS)
+    map_x = as_map((cols + dense[rows, cols, 0]).astype(np.float32))
+    map_y = as_map((rows + dense[rows, cols, 1]).astype(np.float32))
+    seen = cv2.remap(target_crop.astype(np.float32), map_x, map_y, cv2.INTER_LINEAR,
+                     borderMode=cv2.BORDER_REPLICATE).reshape(-1, 3)[:n].astype(np.float64)  # (M, 3)
+    rendered = render_rgb[rows, cols].astype(np.float64)  # (M, 3)
+    cells, cell = projector.count.size, projector.cell
+    count = np.maximum(projector.count, 1)
+    cell_sum = lambda values: np.bincount(cell, weights=values, minlength=cells)
+    cross = render_energy = seen_energy = 0.0
+    for ch in range(3):
+        a = rendered[:, ch] - (cell_sum(rendered[:, ch]) / count)[cell]
+        b = seen[:, ch] - (cell_sum(seen[:, ch]) / count)[cell]
+        cross = cross + cell_sum(a * b)
+        render_energy = render_energy + cell_sum(a * a)
+        seen_energy = seen_energy + cell_sum(b * b)
+    ncc = cross / (np.sqrt(render_energy * seen_energy) + 1e-6)
+    return ncc[projector.count > 0]
+
+
+def visible_cells(projector: geo.CoarseFlowProjector, flow_inter: np.ndarray, render_rgb: np.ndarray,
+                  target_crop: np.ndarray) -> np.ndarray | None:
+    """(C,) bool: the rendered cells that the image confirms (``cell_render_target_ncc`` above
+    ``VISIBLE_NCC_THRESHOLD``); None (= every cell) where fewer than ``MIN_VISIBLE_CELLS`` do."""
+    seen = cell_render_target_ncc(projector, flow_inter, render_rgb, target_crop) > VISIBLE_NCC_THRESHOLD
+    return seen if seen.sum() >= MIN_VISIBLE_CELLS else None
+
+
 def flow_pnp_pose(projector: geo.CoarseFlowProjector, flow_inter: np.ndarray, K_crop: np.ndarray,
-                  head_pose: np.ndarray, crop_size: int) -> tuple[np.ndarray, float]:
+                  head_pose: np.ndarray, crop_size: int, cells: np.ndarray | None = None) -> tuple[np.ndarray, float]:
     """The pose whose projection best fits ``flow_inter`` ((2, H/s, W/s), coarse pixels) and the
     share of the rendered cells it fits within the threshold; ``(head_pose, 0.0)`` when the fit
     fails.  RANSAC PnP seeded with ``head_pose`` (4x4 T_co), then Levenberg-Marquardt on the
-    inliers.  (A trimmed LM fit from the head's pose without RANSAC costs 6 instead of 22 ms
-    per object here, but scored 63.2 against 64.3 % at N = 4.)"""
+    inliers.  ``cells`` ((C,) bool, ``cell_correspondences`` order) restricts the fit to those
+    cells.  (A trimmed LM fit from the head's pose without RANSAC costs 6 instead of 22 ms per
+    object here, but scored 63.2 against 64.3 % at N = 4.)"""
     points, targets = projector.cell_correspondences(flow_inter)
+    if cells is not None:
+        points, targets = points[cells], targets[cells]
     if len(points) < MIN_CORRESPONDENCES:
         return head_pose, 0.0
     rvec, _ = cv2.Rodrigues(head_pose[:3, :3])

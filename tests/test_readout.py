@@ -1,4 +1,4 @@
-"""The flow-PnP pose readout (service.readout) and how the pipeline and the model use it."""
+"""The flow-PnP pose readouts (service.readout) and how the pipeline and the model use them."""
 
 from __future__ import annotations
 
@@ -12,7 +12,8 @@ import pytest
 from service import geometry as geo
 from service.errors import ModelError
 from service.model import OnnxRefinerModel
-from service.readout import FLOW_PNP_FIRST_STEP, flow_pnp_pose
+from service.readout import (FLOW_PNP_FIRST_STEP, MIN_VISIBLE_CELLS, cell_render_target_ncc, flow_pnp_pose,
+                             visible_cells)
 from tests.support import REPO_ROOT, model_dir
 
 SIZE = 128
@@ -75,6 +76,72 @@ def test_too_few_cells_give_back_the_heads_pose(poses):
     np.testing.assert_array_equal(fitted, pose0)
 
 
+def noise_texture(seed: int) -> np.ndarray:
+    """(SIZE, SIZE, 3) uint8 colour noise, blurred a little so that bilinear sampling is smooth."""
+    noise = np.random.default_rng(seed).uniform(0, 255, size=(SIZE, SIZE, 3)).astype(np.float32)
+    return np.clip(cv2.GaussianBlur(noise, (3, 3), 0.8), 0, 255).astype(np.uint8)
+
+
+SHIFT_CELLS = 1  # the target is the render moved one coarse cell (8 px) right and down
+
+
+def shifted_scene(poses):
+    """The dome's render, its noise texture, and a target crop that is that texture moved by
+    SHIFT_CELLS; the flow that says so."""
+    projector = bumpy_render(poses[0])
+    render = noise_texture(1)
+    target = np.roll(render, (8 * SHIFT_CELLS, 8 * SHIFT_CELLS), axis=(0, 1))
+    flow = np.full((2, SIZE // 8, SIZE // 8), float(SHIFT_CELLS), dtype=np.float32)
+    return projector, render, target, flow
+
+
+def test_cells_correlate_where_the_flow_lands_on_their_own_texture(poses):
+    projector, render, target, flow = shifted_scene(poses)
+    ncc = cell_render_target_ncc(projector, flow, render, target)
+    well_covered = projector.count[projector.count > 0] >= 8
+    assert ncc[well_covered].min() > 0.99
+    # a flow one cell off lands on unrelated noise
+    assert np.median(cell_render_target_ncc(projector, flow + 1.0, render, target)) < 0.2
+
+
+def test_an_occluder_fails_the_cells_it_covers(poses):
+    projector, render, target, flow = shifted_scene(poses)
+    occluded = target.copy()
+    occluded[:, 72:] = noise_texture(2)[:, 72:]  # covers what the render's columns >= 64 move to
+    seen = visible_cells(projector, flow, render, occluded)
+    cell_cols = (np.nonzero(projector.count)[0] % (SIZE // 8)) * 8  # each cell's first render column
+    well_covered = projector.count[projector.count > 0] >= 8
+    assert seen[(cell_cols < 64) & well_covered].all()
+    assert not seen[cell_cols >= 64].any()
+
+
+def test_a_textureless_render_confirms_nothing_so_every_cell_is_fitted(poses):
+    projector, _, target, flow = shifted_scene(poses)
+    flat = np.full((SIZE, SIZE, 3), 128, dtype=np.uint8)
+    assert (cell_render_target_ncc(projector, flow, flat, target) < 0.5).all()
+    assert visible_cells(projector, flow, flat, target) is None
+    assert MIN_VISIBLE_CELLS >= 6
+
+
+def test_the_fit_to_confirmed_cells_ignores_a_consistent_majority(poses):
+    """The GMC's guesses for hidden parts agree with *a* rigid motion, just not the true one:
+    with 60 % of the cells moving as ``wrong``, RANSAC on every cell follows them; restricted to
+    the confirmed cells the fit finds the true pose."""
+    pose0, true = poses
+    wrong = true.copy()
+    wrong[2, 3] += 0.04
+    projector = bumpy_render(pose0)
+    rows, cols = np.nonzero(projector.coarse_mask)
+    flow = projector.coarse_flow(true).transpose(2, 0, 1).copy()
+    hidden = cols >= np.quantile(cols, 0.4)
+    flow[:, rows[hidden], cols[hidden]] = projector.coarse_flow(wrong).transpose(2, 0, 1)[:, rows[hidden], cols[hidden]]
+    every, _ = flow_pnp_pose(projector, flow, K_CROP, pose0, SIZE)
+    confirmed, share = flow_pnp_pose(projector, flow, K_CROP, pose0, SIZE, cells=~hidden)
+    assert abs(every[2, 3] - wrong[2, 3]) < abs(every[2, 3] - true[2, 3])
+    assert np.abs(confirmed[:3, 3] - true[:3, 3]).max() < 3e-3
+    assert share > 0.95
+
+
 def test_a_manifest_naming_an_unknown_readout_is_refused(tmp_path):
     folder = tmp_path / "model"
     shutil.copytree(model_dir(), folder, ignore=shutil.ignore_patterns("eval-*", "*.pt", "*.png", "*.csv"))
@@ -86,10 +153,12 @@ def test_a_manifest_naming_an_unknown_readout_is_refused(tmp_path):
 
 
 @pytest.mark.parametrize("name, readout", [("gmflow-small", "head"), ("gmflow-small-192", "head"),
-                                            ("gmflow-small-256", "flow_pnp")])
+                                            ("gmflow-small-256", "flow_pnp_visible")])
 def test_the_shipped_models_name_their_readout(name, readout):
-    """flow_pnp only where it was measured better (256²: 64.3 against 59.5 % at N = 4,
-    models/gmflow-small-256/paired-head-vs-flow-pnp.md; 128²: 51.7 against 50.7 %)."""
+    """A fit only where it was measured better: 256², 67.7 % against flow_pnp's 64.3 and the
+    head's 59.5 at N = 4 (models/gmflow-small-256/paired-flow-pnp-vs-visible.md); at 128²
+    neither fit is significantly better than the head (flow_pnp 51.7, flow_pnp_visible 53.2,
+    head 50.7 %, p = 0.12)."""
     assert OnnxRefinerModel(REPO_ROOT / "models" / name).spec.pose_readout == readout
 
 
@@ -114,13 +183,14 @@ def test_the_readout_changes_what_is_reported_not_the_loop(tmp_path):
     data = ev.load_benchmark(tmp_path)
     batch = {k: v for k, v in data.items() if k != "_shards"}
     traces = {}
-    for readout in ("head", "flow_pnp"):
+    for readout in ("head", "flow_pnp", "flow_pnp_visible"):
         refiner = ev.OnnxGMFlow(str(model_dir()), threads=1, pose_readout=readout)
         results, _, _ = refiner.pipeline.iterate(refiner.prepared(batch), 3, return_trace=True)
         traces[readout] = results
-    for head, fit in zip(traces["head"], traces["flow_pnp"]):
-        for k in range(FLOW_PNP_FIRST_STEP - 1):
-            np.testing.assert_array_equal(head.trace[k], fit.trace[k])
-        assert head.score == fit.score
-        np.testing.assert_array_equal(fit.pose, fit.trace[-1])
-    assert any(not np.allclose(h.pose, f.pose) for h, f in zip(traces["head"], traces["flow_pnp"]))
+    for readout in ("flow_pnp", "flow_pnp_visible"):
+        for head, fit in zip(traces["head"], traces[readout]):
+            for k in range(FLOW_PNP_FIRST_STEP - 1):
+                np.testing.assert_array_equal(head.trace[k], fit.trace[k])
+            assert head.score == fit.score
+            np.testing.assert_array_equal(fit.pose, fit.trace[-1])
+        assert any(not np.allclose(h.pose, f.pose) for h, f in zip(traces["head"], traces[readout]))
