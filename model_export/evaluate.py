@@ -254,7 +254,7 @@ class TorchGMFlow:
         self.stride = 8
 
     def refine(self, batch: dict[str, np.ndarray], iterations: int) -> tuple[list[np.ndarray], np.ndarray]:
-        from service.pipeline import flow_consistency, score_from_consistency  # noqa: PLC0415
+        from service.pipeline import object_score  # noqa: PLC0415
 
         t = self.torch
         with t.no_grad():
@@ -268,7 +268,7 @@ class TorchGMFlow:
             p = prepare_rendered(RefineTarget("", batch["pose_init"][i].astype(np.float64)),
                                  batch["K_crop"][i].astype(np.float64), batch["target"][i], batch["source"][i],
                                  batch["source_depth"][i])
-            scores.append(score_from_consistency(flow_consistency(p, poses[-1][i], last_flow[i], self.stride)))
+            scores.append(object_score(p, poses[-1][i], last_flow[i])[0])
         return poses, np.array(scores)
 
 

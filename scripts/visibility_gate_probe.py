@@ -6,7 +6,10 @@ step, ADD(-S)-0.1d recall by visibility bin for: the head's pose; the flow-PnP f
 cell; the fit to the cells whose render-target correlation exceeds each ``--ncc`` threshold
 (fewer than ``--min-cells`` confirmed: every cell); and, where the shards hold the scene depth,
 the *oracle* fit to the cells truly visible at the ground-truth pose (the gate's ceiling).
-Thresholds are chosen on shards the model never trained on, then confirmed on synth-v1:
+It also compares per-object scores (``service.pipeline.object_score`` and what it was chosen
+over) by how well they separate right from wrong poses (AUROC), for the head's pose and for
+the shipped gate's fit.  Thresholds are chosen on shards the model never trained on, then
+confirmed on synth-v1:
 
 ``.venv/bin/python scripts/visibility_gate_probe.py --model models/gmflow-small-256 --data data/train-occluded-256b --limit 400``
 """
@@ -14,15 +17,17 @@ Thresholds are chosen on shards the model never trained on, then confirmed on sy
 from __future__ import annotations
 
 import argparse
+import time
 
 import numpy as np
 from tqdm import tqdm
 
-from model_export.evaluate import VISIBILITY_BINS, OnnxGMFlow, ShardArrays, has_scene_depth, load_benchmark
+from model_export.evaluate import VISIBILITY_BINS, OnnxGMFlow, ShardArrays, auroc, has_scene_depth, load_benchmark
 from model_export.synth import SCENE_DEPTH_KEY, decode_scene_depth
 from service import geometry as geo
 from service import metrics
-from service.readout import cell_render_target_ncc, flow_pnp_pose
+from service.pipeline import confirmed_score, score_from_consistency
+from service.readout import VISIBLE_NCC_THRESHOLD, cell_render_target_ncc, cells_to_fit, flow_pnp_pose
 
 # a cell's mean point is visible where the scene's depth at its image pixel is its own depth
 ORACLE_DEPTH_TOLERANCE_M = 0.01
@@ -37,6 +42,21 @@ def truly_visible(points_obj: np.ndarray, pose_gt: np.ndarray, K: np.ndarray, sc
     inside = (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
     ui, vi = np.clip(np.round(u).astype(int), 0, w - 1), np.clip(np.round(v).astype(int), 0, h - 1)
     return inside & (np.abs(scene_depth_m[vi, ui] - cam[:, 2]) < ORACLE_DEPTH_TOLERANCE_M)
+
+
+SCORES = ("exp(-c/2px), every cell", "exp(-c/2px), confirmed cells", "confirmed share",
+          "exp(-c/2px), confirmed cells, x confirmed share (object_score)")
+
+
+def score_variants(p, flow: np.ndarray, pose: np.ndarray, confirmed: np.ndarray) -> list[float]:
+    """The SCORES of ``pose`` for one object (``flow`` = its last f_inter, (2, S/s, S/s))."""
+    pose_flow = p.projector.coarse_flow(pose)
+    diff = np.linalg.norm(flow.transpose(1, 2, 0)[p.projector.coarse_mask] - pose_flow[p.projector.coarse_mask],
+                          axis=-1) * p.projector.stride
+    cells = cells_to_fit(confirmed)
+    on_confirmed = score_from_consistency(float(diff[cells].mean() if cells is not None else diff.mean()))
+    return [score_from_consistency(float(diff.mean())), on_confirmed, float(confirmed.mean()),
+            confirmed_score(flow, pose_flow, p.projector, confirmed)[0]]
 
 
 def last_step(model, prepared, iterations: int) -> tuple[list[np.ndarray], np.ndarray]:
@@ -83,6 +103,16 @@ def main(argv: list[str] | None = None) -> None:
     n = len(data["diameter"])
     correct = {v: np.zeros(n, dtype=bool) for v in variants}
     confirmed_share = np.zeros(n)
+    ncc_auroc = []  # per sample with visible and hidden cells: the NCC against the oracle's visibility
+    scored = ("head", "shipped gate")  # whose scores are compared
+    scores = {who: np.zeros((n, len(SCORES))) for who in scored}
+    costs_ms = {"cell NCC": [], "fit, every cell": [], "fit, shipped gate": []}  # per object
+
+    def timed(name: str, call):
+        start = time.perf_counter()
+        out = call()
+        costs_ms[name].append(1e3 * (time.perf_counter() - start))
+        return out
     for start in tqdm(range(0, n, args.batch_size)):
         idx = np.arange(start, min(start + args.batch_size, n))
         batch = {k: v[idx] for k, v in data.items() if k != "_shards"}
@@ -92,19 +122,26 @@ def main(argv: list[str] | None = None) -> None:
             p, head, flow = prepared[j], heads[j], flow_inter[j]
             gt, pts = batch["pose_gt"][j].astype(np.float64), batch["points"][j].astype(np.float64)
             fit = lambda cells=None: flow_pnp_pose(p.projector, flow, p.K_crop, head, size, cells)[0]
-            poses = {"head": head, "fit, every cell": fit()}
-            ncc = cell_render_target_ncc(p.projector, flow, p.render_rgb, p.target_crop)
-            confirmed_share[i] = (ncc > 0.5).mean()
+            poses = {"head": head, "fit, every cell": timed("fit, every cell", fit)}
+            ncc = timed("cell NCC", lambda: cell_render_target_ncc(p.projector, flow, p.render_rgb, p.target_crop))
+            confirmed_share[i] = (ncc > VISIBLE_NCC_THRESHOLD).mean()
             for t, m in gated:
                 seen = ncc > t
                 poses[f"fit, ncc > {t}, >= {m} cells"] = fit(seen) if seen.sum() >= m else poses["fit, every cell"]
+            confirmed = ncc > VISIBLE_NCC_THRESHOLD
+            poses["shipped gate"] = timed("fit, shipped gate", lambda: fit(cells_to_fit(confirmed)))
+            for who in scored:
+                scores[who][i] = score_variants(p, flow, poses[who], confirmed)
             if scene_depth is not None:
                 cell_points, _ = p.projector.cell_correspondences(flow)
                 visible = truly_visible(cell_points, gt, batch["K"][j].astype(np.float64),
                                         decode_scene_depth(scene_depth[i]))
                 poses["fit, truly visible cells (oracle)"] = fit(visible)
-            for v in variants:
-                correct[v][i] = metrics.add_or_adds(poses[v], gt, pts, False) < 0.1 * batch["diameter"][j]
+                if 0 < visible.sum() < len(visible):
+                    ncc_auroc.append(auroc(ncc, visible))
+            for v in variants + ["shipped gate"]:
+                correct.setdefault(v, np.zeros(n, dtype=bool))[i] = (
+                    metrics.add_or_adds(poses[v], gt, pts, False) < 0.1 * batch["diameter"][j])
     bins = [("all", 0.0, 1.01)] + list(VISIBILITY_BINS)
     masks = [(name, (data["visib_fract"] >= lo) & (data["visib_fract"] < hi)) for name, lo, hi in bins]
     print(f"{args.data}, {n} samples, N = {args.iterations}: ADD(-S)-0.1d recall (%) by visible fraction")
@@ -114,7 +151,16 @@ def main(argv: list[str] | None = None) -> None:
         print(f"{v:38s}" + "".join(f"{100 * correct[v][m].mean():14.1f}" if m.any() else f"{'-':>14s}" for _, m in masks))
     for name, m in masks:
         if m.any():
-            print(f"median share of cells with ncc > 0.5, {name}: {np.median(confirmed_share[m]):.2f}")
+            print(f"median share of cells with ncc > {VISIBLE_NCC_THRESHOLD}, {name}: {np.median(confirmed_share[m]):.2f}")
+    print("cost per object (ms, median / p90, this process; the service runs one NCC and one fit per pass): "
+          + ", ".join(f"{k} {np.median(v):.1f} / {np.percentile(v, 90):.1f}" for k, v in costs_ms.items()))
+    for who in scored:
+        print(f"score AUROC (correct = ADD < 0.1 d) for the {who}'s pose, recall {100 * correct[who].mean():.1f} %:")
+        for k, name in enumerate(SCORES):
+            print(f"  {name:66s} {auroc(scores[who][:, k], correct[who]):.3f}")
+    if ncc_auroc:
+        print(f"cell NCC against the oracle's visibility: median AUROC {np.median(ncc_auroc):.3f} "
+              f"over {len(ncc_auroc)} samples with visible and hidden cells")
 
 
 if __name__ == "__main__":

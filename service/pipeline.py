@@ -28,11 +28,12 @@ from service.catalog import ObjectCatalog
 from service.classical import ClassicalConfig, ClassicalRefiner, RigidObject, polish_config
 from service.errors import InvalidArgument
 from service.model import OnnxRefinerModel
-from service.readout import FLOW_PNP_FIRST_STEP, check_readout, flow_pnp_pose, visible_cells
+from service.readout import FLOW_PNP_FIRST_STEP, cells_to_fit, check_readout, confirmed_cells, flow_pnp_pose
 from service.rendering import FIXED_LIGHTING, RendererPool, SceneItem
 
-# Score = exp(-consistency / SCORE_SCALE_PX): consistency is the mean disagreement (crop pixels)
-# between the network's last intermediate flow and the flow induced by the refined pose.
+# Score = exp(-consistency / SCORE_SCALE_PX) x the share of rendered cells the image confirms:
+# consistency is the mean disagreement (crop pixels) between the network's last intermediate
+# flow and the flow induced by the refined pose, over the confirmed cells (object_score).
 SCORE_SCALE_PX = 2.0
 
 
@@ -261,6 +262,7 @@ class RefinementPipeline:
         traces: list[list[np.ndarray]] = [[] for _ in prepared]
         flow_inter = flow
         pose_flows: list[np.ndarray | None] = [None] * b  # coarse flow induced by the current pose
+        confirmed: list[np.ndarray | None] = [None] * b  # flow_pnp_visible: the cells the last step's image confirms
         for k in range(iterations):
             check()
             with times.stage("step"):
@@ -271,11 +273,17 @@ class RefinementPipeline:
                 next_flow = np.empty_like(flow)
                 for i, p in enumerate(prepared):
                     poses[i] = geo.apply_pose_update(poses[i], out["rot6d"][i], out["trans_update"][i], p.K_crop)
-                    if return_trace or k == iterations - 1:
-                        reported[i] = self._read_out(p, flow_inter[i], poses[i], k + 1)
+                    last = k == iterations - 1
+                    if return_trace or last:
+                        # flow_pnp_visible fits the cells the image confirms; the score reuses the
+                        # last step's (other readouts: object_score finds them, in the score stage)
+                        seen = (confirmed_cells(p.projector, flow_inter[i], p.render_rgb, p.target_crop)
+                                if self.pose_readout == "flow_pnp_visible" else None)
+                        reported[i] = self._read_out(p, flow_inter[i], poses[i], k + 1, seen)
+                        confirmed[i] = seen
                     if return_trace:
                         traces[i].append(reported[i].copy())
-                    if self.model.spec.shape_constraint or k == iterations - 1:
+                    if self.model.spec.shape_constraint or last:
                         # (after the last step this is the score's reference, not a query)
                         pose_flows[i] = p.projector.coarse_flow(poses[i])
                     next_flow[i] = pose_flows[i].transpose(2, 0, 1) if self.model.spec.shape_constraint else flow_inter[i]
@@ -283,38 +291,54 @@ class RefinementPipeline:
         with times.stage("score"):
             results = []
             for i, p in enumerate(prepared):
-                consistency = (coarse_flow_consistency(flow_inter[i], pose_flows[i], p.projector.coarse_mask,
-                                                       p.projector.stride) if iterations else float("nan"))
-                score = score_from_consistency(consistency)
+                if iterations:
+                    # the head's reported pose has its flow already (the last projection)
+                    pose_flow = pose_flows[i] if self.pose_readout == "head" else None
+                    score, consistency = object_score(p, reported[i], flow_inter[i], confirmed[i], pose_flow)
+                else:
+                    score, consistency = 0.0, float("nan")
                 results.append(RefinementResult(p.target.object_id, reported[i], traces[i], score, consistency))
         return results, times, iterations
 
-    def _read_out(self, p: PreparedObject, flow_inter: np.ndarray, head_pose: np.ndarray, step: int) -> np.ndarray:
-        """The pose that step ``step`` (1-based) reports (service.readout)."""
+    def _read_out(self, p: PreparedObject, flow_inter: np.ndarray, head_pose: np.ndarray, step: int,
+                  confirmed: np.ndarray | None) -> np.ndarray:
+        """The pose that step ``step`` (1-based) reports (service.readout); ``confirmed``: the
+        cells the image confirms ((C,) bool; required for flow_pnp_visible)."""
         if self.pose_readout == "head" or step < FLOW_PNP_FIRST_STEP:
             return head_pose.copy()
-        cells = (visible_cells(p.projector, flow_inter, p.render_rgb, p.target_crop)
-                 if self.pose_readout == "flow_pnp_visible" else None)
-        return flow_pnp_pose(p.projector, flow_inter, p.K_crop, head_pose, self.size, cells)[0]
+        fit_cells = cells_to_fit(confirmed) if self.pose_readout == "flow_pnp_visible" else None
+        return flow_pnp_pose(p.projector, flow_inter, p.K_crop, head_pose, self.size, fit_cells)[0]
 
 
-def flow_consistency(p: PreparedObject, pose: np.ndarray, flow_inter: np.ndarray, stride: int) -> float:
-    """Mean |f_inter - f(P_N)| over the render's coarse cells, in crop pixels.
+def object_score(p: PreparedObject, pose: np.ndarray, flow_inter: np.ndarray, confirmed: np.ndarray | None = None,
+                 pose_flow: np.ndarray | None = None) -> tuple[float, float]:
+    """(score, consistency in crop px) of the refined ``pose`` of one object: ``flow_inter``
+    (2, S/s, S/s) is the network's last intermediate flow, its own estimate of where every
+    rendered cell lies in the target; ``pose`` induces where the rigid object puts it.  When the
+    refinement converged on the object they agree on the cells the image confirms, and most
+    cells are confirmed; when it failed (wrong object, heavy clutter, lost track) they do not.
+    ``confirmed`` and ``pose_flow`` (S/s, S/s, 2) are computed here unless given."""
+    if confirmed is None:
+        confirmed = confirmed_cells(p.projector, flow_inter, p.render_rgb, p.target_crop)
+    if pose_flow is None:
+        pose_flow = p.projector.coarse_flow(pose)
+    return confirmed_score(flow_inter, pose_flow, p.projector, confirmed)
 
-    ``flow_inter`` (2, S/stride, S/stride) is the network's last intermediate flow, in coarse
-    cells: its own estimate of where each render pixel is in the target.  The refined pose's
-    induced flow is where the rigid object puts it.  When the refinement converged on the
-    object they agree; when it failed (wrong object, heavy clutter, lost track) they do not."""
-    projector = p.projector if p.projector.stride == stride else geo.CoarseFlowProjector(p.points_obj, p.mask,
-                                                                                          p.K_crop, stride)
-    return coarse_flow_consistency(flow_inter, projector.coarse_flow(pose), projector.coarse_mask, stride)
 
-
-def coarse_flow_consistency(flow_inter: np.ndarray, pose_flow: np.ndarray, coarse_mask: np.ndarray,
-                            stride: int) -> float:
-    """:func:`flow_consistency` from the pose-induced coarse flow (S/s, S/s, 2) already computed."""
-    diff = np.linalg.norm(flow_inter.transpose(1, 2, 0) - pose_flow, axis=-1) * stride
-    return float(diff[coarse_mask].mean()) if coarse_mask.any() else float("inf")
+def confirmed_score(flow_inter: np.ndarray, pose_flow: np.ndarray, projector: geo.CoarseFlowProjector,
+                    confirmed: np.ndarray) -> tuple[float, float]:
+    """(score, consistency in crop px): exp(-c / SCORE_SCALE_PX) times the confirmed share of
+    the rendered cells, c the mean |f_inter - pose flow| over the confirmed cells (every cell
+    where fewer than MIN_VISIBLE_CELLS are).  A pose that the image confirms on few cells is
+    scored low even where the flow agrees with it.  On synth-v1 at N = 4 this separates right
+    from wrong poses with AUROC 0.86 against 0.82 for the plain consistency over every cell
+    (256², ``flow_pnp_visible`` against the head readout), 0.83 against 0.75 (128², head
+    readout)."""
+    diff = np.linalg.norm(flow_inter.transpose(1, 2, 0)[projector.coarse_mask] - pose_flow[projector.coarse_mask],
+                          axis=-1) * projector.stride  # (C,) crop pixels, cell_correspondences order
+    cells = cells_to_fit(confirmed)
+    consistency = float(diff[cells].mean() if cells is not None else diff.mean()) if len(diff) else float("inf")
+    return score_from_consistency(consistency) * float(confirmed.mean() if len(confirmed) else 0.0), consistency
 
 
 def score_from_consistency(consistency_px: float) -> float:

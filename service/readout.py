@@ -17,7 +17,8 @@ error there.  ``flow_pnp_visible`` fits only the cells that the image confirms: 
 rendered pixels, moved by f_inter, land on target pixels of the same texture (zero-mean
 normalised cross-correlation over the cell, all three channels, so the render's fixed
 lighting against the scene's does not matter).  An occluder or a wrong flow breaks the
-correlation; where too few cells pass (a textureless object, say) it fits every cell.
+correlation; where too few cells pass (a textureless object, say) it fits every cell.  The
+same confirmation scores the result (``service.pipeline.confirmed_score``).
 """
 
 from __future__ import annotations
@@ -81,12 +82,17 @@ def cell_render_target_ncc(projector: geo.CoarseFlowProjector, flow_inter: np.nd
     return ncc[projector.count > 0]
 
 
-def visible_cells(projector: geo.CoarseFlowProjector, flow_inter: np.ndarray, render_rgb: np.ndarray,
-                  target_crop: np.ndarray) -> np.ndarray | None:
+def confirmed_cells(projector: geo.CoarseFlowProjector, flow_inter: np.ndarray, render_rgb: np.ndarray,
+                    target_crop: np.ndarray) -> np.ndarray:
     """(C,) bool: the rendered cells that the image confirms (``cell_render_target_ncc`` above
-    ``VISIBLE_NCC_THRESHOLD``); None (= every cell) where fewer than ``MIN_VISIBLE_CELLS`` do."""
-    seen = cell_render_target_ncc(projector, flow_inter, render_rgb, target_crop) > VISIBLE_NCC_THRESHOLD
-    return seen if seen.sum() >= MIN_VISIBLE_CELLS else None
+    ``VISIBLE_NCC_THRESHOLD``)."""
+    return cell_render_target_ncc(projector, flow_inter, render_rgb, target_crop) > VISIBLE_NCC_THRESHOLD
+
+
+def cells_to_fit(confirmed: np.ndarray) -> np.ndarray | None:
+    """``flow_pnp_visible``'s cells: the confirmed ones, or None (every cell) where fewer than
+    ``MIN_VISIBLE_CELLS`` are."""
+    return confirmed if confirmed.sum() >= MIN_VISIBLE_CELLS else None
 
 
 def flow_pnp_pose(projector: geo.CoarseFlowProjector, flow_inter: np.ndarray, K_crop: np.ndarray,

@@ -12,8 +12,9 @@ import pytest
 from service import geometry as geo
 from service.errors import ModelError
 from service.model import OnnxRefinerModel
-from service.readout import (FLOW_PNP_FIRST_STEP, MIN_VISIBLE_CELLS, cell_render_target_ncc, flow_pnp_pose,
-                             visible_cells)
+from service.pipeline import confirmed_score
+from service.readout import (FLOW_PNP_FIRST_STEP, MIN_VISIBLE_CELLS, cell_render_target_ncc, cells_to_fit,
+                             confirmed_cells, flow_pnp_pose)
 from tests.support import REPO_ROOT, model_dir
 
 SIZE = 128
@@ -108,7 +109,7 @@ def test_an_occluder_fails_the_cells_it_covers(poses):
     projector, render, target, flow = shifted_scene(poses)
     occluded = target.copy()
     occluded[:, 72:] = noise_texture(2)[:, 72:]  # covers what the render's columns >= 64 move to
-    seen = visible_cells(projector, flow, render, occluded)
+    seen = confirmed_cells(projector, flow, render, occluded)
     cell_cols = (np.nonzero(projector.count)[0] % (SIZE // 8)) * 8  # each cell's first render column
     well_covered = projector.count[projector.count > 0] >= 8
     assert seen[(cell_cols < 64) & well_covered].all()
@@ -119,8 +120,32 @@ def test_a_textureless_render_confirms_nothing_so_every_cell_is_fitted(poses):
     projector, _, target, flow = shifted_scene(poses)
     flat = np.full((SIZE, SIZE, 3), 128, dtype=np.uint8)
     assert (cell_render_target_ncc(projector, flow, flat, target) < 0.5).all()
-    assert visible_cells(projector, flow, flat, target) is None
+    assert not confirmed_cells(projector, flow, flat, target).any()
+    assert cells_to_fit(confirmed_cells(projector, flow, flat, target)) is None
     assert MIN_VISIBLE_CELLS >= 6
+
+
+def test_the_score_counts_the_confirmed_cells(poses):
+    """score = exp(-c / 2 px) x confirmed share, c over the confirmed cells only."""
+    pose0, true = poses
+    projector = bumpy_render(pose0)
+    pose_flow = projector.coarse_flow(true)  # (16, 16, 2)
+    flow = pose_flow.transpose(2, 0, 1).copy()
+    every = np.ones(int(projector.coarse_mask.sum()), dtype=bool)
+    assert confirmed_score(flow, pose_flow, projector, every) == pytest.approx((1.0, 0.0), abs=1e-6)
+    # an occluder on half of the cells: their flow is off, but only the confirmed half counts
+    rows, cols = np.nonzero(projector.coarse_mask)
+    half = cols >= np.median(cols)
+    flow[:, rows[half], cols[half]] += 2.0
+    score, consistency = confirmed_score(flow, pose_flow, projector, ~half)
+    assert consistency == pytest.approx(0.0, abs=1e-6)
+    assert score == pytest.approx((~half).mean())
+    # too few confirmed cells: the consistency is over every cell, and the score is low
+    few = np.zeros_like(every)
+    few[:3] = True
+    score, consistency = confirmed_score(flow, pose_flow, projector, few)
+    assert consistency == pytest.approx(half.mean() * 2.0 * np.sqrt(2) * 8, rel=1e-4)
+    assert score < 0.01
 
 
 def test_the_fit_to_confirmed_cells_ignores_a_consistent_majority(poses):
@@ -152,13 +177,14 @@ def test_a_manifest_naming_an_unknown_readout_is_refused(tmp_path):
         OnnxRefinerModel(folder)
 
 
-@pytest.mark.parametrize("name, readout", [("gmflow-small", "head"), ("gmflow-small-192", "head"),
+@pytest.mark.parametrize("name, readout", [("gmflow-small", "head"), ("gmflow-small-192", "flow_pnp_visible"),
                                             ("gmflow-small-256", "flow_pnp_visible")])
 def test_the_shipped_models_name_their_readout(name, readout):
     """A fit only where it was measured better: 256², 67.7 % against flow_pnp's 64.3 and the
-    head's 59.5 at N = 4 (models/gmflow-small-256/paired-flow-pnp-vs-visible.md); at 128²
-    neither fit is significantly better than the head (flow_pnp 51.7, flow_pnp_visible 53.2,
-    head 50.7 %, p = 0.12)."""
+    head's 59.5 at N = 4 (models/gmflow-small-256/paired-flow-pnp-vs-visible.md); 192², 63.2
+    against 59.3 % (models/gmflow-small-192/paired-head-vs-visible.md); at 128² neither fit is
+    significantly better than the head (flow_pnp 51.7, flow_pnp_visible 53.2, head 50.7 %,
+    p = 0.12)."""
     assert OnnxRefinerModel(REPO_ROOT / "models" / name).spec.pose_readout == readout
 
 
@@ -171,8 +197,9 @@ def test_evaluate_refuses_a_readout_where_there_is_no_loop():
 
 
 def test_the_readout_changes_what_is_reported_not_the_loop(tmp_path):
-    """Through the evaluation on a tiny synth set: step 1 reports the head's pose under both
-    readouts, and the loop (driven by the head) gives the same score; later steps differ."""
+    """Through the evaluation on a tiny synth set: step 1 reports the head's pose under every
+    readout (the loop is driven by the head); later steps differ, and each result is scored
+    for the pose it reports."""
     from dataclasses import replace
 
     from model_export import evaluate as ev
@@ -191,6 +218,26 @@ def test_the_readout_changes_what_is_reported_not_the_loop(tmp_path):
         for head, fit in zip(traces["head"], traces[readout]):
             for k in range(FLOW_PNP_FIRST_STEP - 1):
                 np.testing.assert_array_equal(head.trace[k], fit.trace[k])
-            assert head.score == fit.score
+            assert 0.0 <= fit.score <= 1.0
             np.testing.assert_array_equal(fit.pose, fit.trace[-1])
         assert any(not np.allclose(h.pose, f.pose) for h, f in zip(traces["head"], traces[readout]))
+
+
+def test_the_score_drops_where_the_image_does_not_show_the_object(tmp_path):
+    """The same renders refined against their crops and against noise: where nothing in the
+    image confirms the object, the score falls to ~0 whatever the flow agrees with."""
+    from dataclasses import replace
+
+    from model_export import evaluate as ev
+    from model_export.synth import synth_v1_config, write_shard
+
+    size = json.loads((model_dir() / "manifest.json").read_text())["input_size"]
+    write_shard((replace(synth_v1_config(), num_shapes=2, crop_size=size), 98, 0, 4, str(tmp_path), False))
+    batch = {k: v for k, v in ev.load_benchmark(tmp_path).items() if k != "_shards"}
+    refiner = ev.OnnxGMFlow(str(model_dir()), threads=1)
+    seen, _, _ = refiner.pipeline.iterate(refiner.prepared(batch), 4)
+    noise = np.random.default_rng(0).integers(0, 256, size=batch["target"].shape, dtype=np.uint8)
+    unseen, _, _ = refiner.pipeline.iterate(refiner.prepared(batch | {"target": noise}), 4)
+    assert max(u.score for u in unseen) < 0.01
+    assert all(r.score > u.score for r, u in zip(seen, unseen))
+    assert np.mean([r.score for r in seen]) > 0.05
