@@ -277,8 +277,8 @@ class RefinementPipeline:
                     if return_trace or last:
                         # flow_pnp_visible fits the cells the image confirms; the score reuses the
                         # last step's (other readouts: object_score finds them, in the score stage)
-                        seen = (confirmed_cells(p.projector, flow_inter[i], p.render_rgb, p.target_crop)
-                                if self.pose_readout == "flow_pnp_visible" else None)
+                        fits = self.pose_readout == "flow_pnp_visible" and (last or k + 1 >= FLOW_PNP_FIRST_STEP)
+                        seen = confirmed_cells(p.projector, flow_inter[i], p.render_rgb, p.target_crop) if fits else None
                         reported[i] = self._read_out(p, flow_inter[i], poses[i], k + 1, seen)
                         confirmed[i] = seen
                     if return_trace:

@@ -18,7 +18,7 @@ rendered pixels, moved by f_inter, land on target pixels of the same texture (ze
 normalised cross-correlation over the cell, all three channels, so the render's fixed
 lighting against the scene's does not matter).  An occluder or a wrong flow breaks the
 correlation; where too few cells pass (a textureless object, say) it fits every cell.  The
-same confirmation scores the result (``service.pipeline.confirmed_score``).
+same confirmation scores every result, whatever the readout (``service.pipeline.object_score``).
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ READOUTS = ("head", "flow_pnp", "flow_pnp_visible")
 RANSAC_THRESHOLD_CROP_FRACTION = 1.0 / 64
 MIN_CORRESPONDENCES = 6
 FLOW_PNP_FIRST_STEP = 2  # 1-based: the first step whose pose flow_pnp reports
-# flow_pnp_visible: a cell counts as seen where its render-target correlation exceeds this
+# a cell is confirmed (flow_pnp_visible fits it; every score counts it) above this correlation
 VISIBLE_NCC_THRESHOLD = 0.7
 MIN_VISIBLE_CELLS = 24  # fewer confirmed cells: fit every cell, as flow_pnp does
 _REMAP_COLUMNS = 128  # cv2.remap wants maps under 32767 rows: sample M pixels as (M/128, 128)
@@ -98,7 +98,7 @@ def cells_to_fit(confirmed: np.ndarray) -> np.ndarray | None:
 def flow_pnp_pose(projector: geo.CoarseFlowProjector, flow_inter: np.ndarray, K_crop: np.ndarray,
                   head_pose: np.ndarray, crop_size: int, cells: np.ndarray | None = None) -> tuple[np.ndarray, float]:
     """The pose whose projection best fits ``flow_inter`` ((2, H/s, W/s), coarse pixels) and the
-    share of the rendered cells it fits within the threshold; ``(head_pose, 0.0)`` when the fit
+    share of the cells fitted that it fits within the threshold; ``(head_pose, 0.0)`` when the fit
     fails.  RANSAC PnP seeded with ``head_pose`` (4x4 T_co), then Levenberg-Marquardt on the
     inliers.  ``cells`` ((C,) bool, ``cell_correspondences`` order) restricts the fit to those
     cells.  (A trimmed LM fit from the head's pose without RANSAC costs 6 instead of 22 ms per

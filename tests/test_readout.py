@@ -13,8 +13,8 @@ from service import geometry as geo
 from service.errors import ModelError
 from service.model import OnnxRefinerModel
 from service.pipeline import confirmed_score
-from service.readout import (FLOW_PNP_FIRST_STEP, MIN_VISIBLE_CELLS, cell_render_target_ncc, cells_to_fit,
-                             confirmed_cells, flow_pnp_pose)
+from service.readout import (FLOW_PNP_FIRST_STEP, cell_render_target_ncc, cells_to_fit, confirmed_cells,
+                             flow_pnp_pose)
 from tests.support import REPO_ROOT, model_dir
 
 SIZE = 128
@@ -122,7 +122,6 @@ def test_a_textureless_render_confirms_nothing_so_every_cell_is_fitted(poses):
     assert (cell_render_target_ncc(projector, flow, flat, target) < 0.5).all()
     assert not confirmed_cells(projector, flow, flat, target).any()
     assert cells_to_fit(confirmed_cells(projector, flow, flat, target)) is None
-    assert MIN_VISIBLE_CELLS >= 6
 
 
 def test_the_score_counts_the_confirmed_cells(poses):
