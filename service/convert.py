@@ -105,7 +105,7 @@ def timings_to_proto(times: StageTimes, total_ms: float) -> pb.StageTimings:
     ms = times.ms
     return pb.StageTimings(queue_ms=ms["queue"], decode_ms=ms["decode"], crop_ms=ms["crop"], render_ms=ms["render"],
                            encode_ms=ms["encode"], step_ms=ms["step"], project_ms=ms["project"], score_ms=ms["score"],
-                           polish_ms=ms["polish"], total_ms=total_ms)
+                           polish_ms=ms["polish"], align_ms=ms["align"], total_ms=total_ms)
 
 
 def target_from(object_id: str, pose: pb.Pose, id_field: str, pose_field: str) -> RefineTarget:

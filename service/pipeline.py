@@ -28,7 +28,9 @@ from service.catalog import ObjectCatalog
 from service.classical import ClassicalConfig, ClassicalRefiner, RigidObject, polish_config
 from service.errors import InvalidArgument
 from service.model import OnnxRefinerModel
-from service.readout import FLOW_PNP_FIRST_STEP, cells_to_fit, check_readout, confirmed_cells, flow_pnp_pose
+from service.alignment import align_pose
+from service.readout import (FLOW_PNP_FIRST_STEP, GATED_READOUTS, cells_to_fit, check_readout, confirmed_cells,
+                             flow_pnp_pose)
 from service.rendering import FIXED_LIGHTING, RendererPool, SceneItem
 
 # Score = exp(-consistency / SCORE_SCALE_PX) x the share of rendered cells the image confirms:
@@ -69,7 +71,7 @@ class StageTimes:
             self.ms[name] += 1e3 * (time.perf_counter() - t0)
 
 
-STAGES = ("queue", "decode", "crop", "render", "encode", "step", "project", "score", "polish")
+STAGES = ("queue", "decode", "crop", "render", "encode", "step", "project", "align", "score", "polish")
 
 
 @dataclass
@@ -277,7 +279,7 @@ class RefinementPipeline:
                     if return_trace or last:
                         # flow_pnp_visible fits the cells the image confirms; the score reuses the
                         # last step's (other readouts: object_score finds them, in the score stage)
-                        fits = self.pose_readout == "flow_pnp_visible" and (last or k + 1 >= FLOW_PNP_FIRST_STEP)
+                        fits = self.pose_readout in GATED_READOUTS and (last or k + 1 >= FLOW_PNP_FIRST_STEP)
                         seen = confirmed_cells(p.projector, flow_inter[i], p.render_rgb, p.target_crop) if fits else None
                         reported[i] = self._read_out(p, flow_inter[i], poses[i], k + 1, seen)
                         confirmed[i] = seen
@@ -288,6 +290,14 @@ class RefinementPipeline:
                         pose_flows[i] = p.projector.coarse_flow(poses[i])
                     next_flow[i] = pose_flows[i].transpose(2, 0, 1) if self.model.spec.shape_constraint else flow_inter[i]
                 flow = next_flow
+            if self.pose_readout == "flow_pnp_visible_aligned" and k + 1 >= FLOW_PNP_FIRST_STEP and (
+                    return_trace or k == iterations - 1):
+                with times.stage("align"):
+                    for i, p in enumerate(prepared):
+                        reported[i] = align_pose(p.projector, p.mask, p.render_rgb, p.target_crop, p.K_crop,
+                                                 reported[i], cells_to_fit(confirmed[i]))
+                        if return_trace:
+                            traces[i][-1] = reported[i].copy()
         with times.stage("score"):
             results = []
             for i, p in enumerate(prepared):
@@ -302,11 +312,11 @@ class RefinementPipeline:
 
     def _read_out(self, p: PreparedObject, flow_inter: np.ndarray, head_pose: np.ndarray, step: int,
                   confirmed: np.ndarray | None) -> np.ndarray:
-        """The pose that step ``step`` (1-based) reports (service.readout); ``confirmed``: the
-        cells the image confirms ((C,) bool; required for flow_pnp_visible)."""
+        """The pose that step ``step`` (1-based) reports (service.readout), before any alignment;
+        ``confirmed``: the cells the image confirms ((C,) bool; required for the gated readouts)."""
         if self.pose_readout == "head" or step < FLOW_PNP_FIRST_STEP:
             return head_pose.copy()
-        fit_cells = cells_to_fit(confirmed) if self.pose_readout == "flow_pnp_visible" else None
+        fit_cells = cells_to_fit(confirmed) if self.pose_readout in GATED_READOUTS else None
         return flow_pnp_pose(p.projector, flow_inter, p.K_crop, head_pose, self.size, fit_cells)[0]
 
 

@@ -19,6 +19,9 @@ normalised cross-correlation over the cell, all three channels, so the render's 
 lighting against the scene's does not matter).  An occluder or a wrong flow breaks the
 correlation; where too few cells pass (a textureless object, say) it fits every cell.  The
 same confirmation scores every result, whatever the readout (``service.pipeline.object_score``).
+``flow_pnp_visible_aligned`` then aligns that fit photometrically to the image on the same
+cells (``service.alignment``): the flow reads the object's scale to about a pixel, the image
+itself more finely.
 """
 
 from __future__ import annotations
@@ -28,7 +31,9 @@ import numpy as np
 
 from service import geometry as geo
 
-READOUTS = ("head", "flow_pnp", "flow_pnp_visible")
+READOUTS = ("head", "flow_pnp", "flow_pnp_visible", "flow_pnp_visible_aligned")
+# the readouts that fit the confirmed cells (and so need the cell NCC at every reported step)
+GATED_READOUTS = ("flow_pnp_visible", "flow_pnp_visible_aligned")
 # RANSAC inlier threshold as a share of the crop side: 4 px at 256², 2 px at 128² (one
 # coarse cell is 8 px; f_inter's L1 error is ~5-6 px at 256²).
 RANSAC_THRESHOLD_CROP_FRACTION = 1.0 / 64

@@ -177,12 +177,13 @@ def test_a_manifest_naming_an_unknown_readout_is_refused(tmp_path):
 
 
 @pytest.mark.parametrize("name, readout", [("gmflow-small", "head"), ("gmflow-small-192", "flow_pnp_visible"),
-                                            ("gmflow-small-256", "flow_pnp_visible")])
+                                            ("gmflow-small-256", "flow_pnp_visible_aligned")])
 def test_the_shipped_models_name_their_readout(name, readout):
-    """A fit only where it was measured better: 256², 67.7 % against flow_pnp's 64.3 and the
-    head's 59.5 at N = 4 (models/gmflow-small-256/paired-flow-pnp-vs-visible.md); 192², 63.2
-    against 59.3 % (models/gmflow-small-192/paired-head-vs-visible.md); at 128² neither fit is
-    significantly better than the head (flow_pnp 51.7, flow_pnp_visible 53.2, head 50.7 %,
+    """A fit only where it was measured better: 256², the aligned fit 74.8 % against the fit's
+    67.7, flow_pnp's 64.3 and the head's 59.5 at N = 4
+    (models/gmflow-small-256/paired-visible-vs-aligned.md, paired-flow-pnp-vs-visible.md); 192²,
+    63.2 against 59.3 % (models/gmflow-small-192/paired-head-vs-visible.md); at 128² neither fit
+    is significantly better than the head (flow_pnp 51.7, flow_pnp_visible 53.2, head 50.7 %,
     p = 0.12)."""
     assert OnnxRefinerModel(REPO_ROOT / "models" / name).spec.pose_readout == readout
 
@@ -209,11 +210,13 @@ def test_the_readout_changes_what_is_reported_not_the_loop(tmp_path):
     data = ev.load_benchmark(tmp_path)
     batch = {k: v for k, v in data.items() if k != "_shards"}
     traces = {}
-    for readout in ("head", "flow_pnp", "flow_pnp_visible"):
+    align_ms = {}
+    for readout in ("head", "flow_pnp", "flow_pnp_visible", "flow_pnp_visible_aligned"):
         refiner = ev.OnnxGMFlow(str(model_dir()), threads=1, pose_readout=readout)
-        results, _, _ = refiner.pipeline.iterate(refiner.prepared(batch), 3, return_trace=True)
-        traces[readout] = results
-    for readout in ("flow_pnp", "flow_pnp_visible"):
+        results, times, _ = refiner.pipeline.iterate(refiner.prepared(batch), 3, return_trace=True)
+        traces[readout], align_ms[readout] = results, times.ms["align"]
+    assert align_ms["flow_pnp_visible"] == 0.0 < align_ms["flow_pnp_visible_aligned"]
+    for readout in ("flow_pnp", "flow_pnp_visible", "flow_pnp_visible_aligned"):
         for head, fit in zip(traces["head"], traces[readout]):
             for k in range(FLOW_PNP_FIRST_STEP - 1):
                 np.testing.assert_array_equal(head.trace[k], fit.trace[k])

@@ -132,7 +132,7 @@ def test_timings_score_and_request_id_are_filled(stub, scenes, manifest):
     for stage in ("decode_ms", "crop_ms", "render_ms", "encode_ms", "step_ms", "project_ms", "score_ms"):
         assert getattr(t, stage) > 0, stage
     assert t.queue_ms >= 0
-    stages = t.decode_ms + t.crop_ms + t.render_ms + t.encode_ms + t.step_ms + t.project_ms + t.score_ms
+    stages = t.decode_ms + t.crop_ms + t.render_ms + t.encode_ms + t.step_ms + t.project_ms + t.align_ms + t.score_ms
     assert stages <= t.total_ms * 1.01 + 0.1
     assert 0.0 <= resp.score <= 1.0
     assert resp.request_id == "robot-7-frame-42"

@@ -45,7 +45,7 @@ class Pose(_message.Message):
     def __init__(self, rotation: _Optional[_Iterable[float]] = ..., translation: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class StageTimings(_message.Message):
-    __slots__ = ("queue_ms", "decode_ms", "crop_ms", "render_ms", "encode_ms", "step_ms", "project_ms", "score_ms", "total_ms", "polish_ms")
+    __slots__ = ("queue_ms", "decode_ms", "crop_ms", "render_ms", "encode_ms", "step_ms", "project_ms", "score_ms", "total_ms", "polish_ms", "align_ms")
     QUEUE_MS_FIELD_NUMBER: _ClassVar[int]
     DECODE_MS_FIELD_NUMBER: _ClassVar[int]
     CROP_MS_FIELD_NUMBER: _ClassVar[int]
@@ -56,6 +56,7 @@ class StageTimings(_message.Message):
     SCORE_MS_FIELD_NUMBER: _ClassVar[int]
     TOTAL_MS_FIELD_NUMBER: _ClassVar[int]
     POLISH_MS_FIELD_NUMBER: _ClassVar[int]
+    ALIGN_MS_FIELD_NUMBER: _ClassVar[int]
     queue_ms: float
     decode_ms: float
     crop_ms: float
@@ -66,7 +67,8 @@ class StageTimings(_message.Message):
     score_ms: float
     total_ms: float
     polish_ms: float
-    def __init__(self, queue_ms: _Optional[float] = ..., decode_ms: _Optional[float] = ..., crop_ms: _Optional[float] = ..., render_ms: _Optional[float] = ..., encode_ms: _Optional[float] = ..., step_ms: _Optional[float] = ..., project_ms: _Optional[float] = ..., score_ms: _Optional[float] = ..., total_ms: _Optional[float] = ..., polish_ms: _Optional[float] = ...) -> None: ...
+    align_ms: float
+    def __init__(self, queue_ms: _Optional[float] = ..., decode_ms: _Optional[float] = ..., crop_ms: _Optional[float] = ..., render_ms: _Optional[float] = ..., encode_ms: _Optional[float] = ..., step_ms: _Optional[float] = ..., project_ms: _Optional[float] = ..., score_ms: _Optional[float] = ..., total_ms: _Optional[float] = ..., polish_ms: _Optional[float] = ..., align_ms: _Optional[float] = ...) -> None: ...
 
 class RefinePoseRequest(_message.Message):
     __slots__ = ("object_id", "image", "camera", "initial_pose", "iterations", "return_trace", "request_id", "passes", "polish_iterations")
