@@ -50,6 +50,9 @@ class ServerConfig:
     # unset (0 = off): DIS flow + PnP at 256 px, sharper depth on well-visible objects (README).
     default_polish_iterations: int = 0
     max_polish_iterations: int = 3
+    # Which pose each step reports (service.readout.READOUTS); "" = the model manifest's.  E.g.
+    # flow_pnp_visible_aligned on the default model: more accurate, slower (README "Model").
+    pose_readout: str = ""
     # HTTP/2 keepalive: the server pings a connection idle this long and closes it when the
     # ping is not answered within keepalive_timeout_s.  That is how a peer that vanished
     # without closing its TCP connection (power cut, cable pulled) gives back its open

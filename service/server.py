@@ -25,6 +25,7 @@ from service.config import ServerConfig
 from service.interceptor import ErrorMappingInterceptor
 from service.model import OnnxRefinerModel
 from service.pipeline import RefinementPipeline
+from service.readout import check_readout
 from service.rendering import RendererPool
 from service.servicer import Limits, PoseRefinerServicer
 from service.telemetry import Telemetry
@@ -151,7 +152,8 @@ def _load(handle: ServerHandle) -> None:
         handle.polish_renderers = RendererPool(polish.crop_size, polish.crop_size)  # GL contexts on first use
         if handle.servicer.limits.default_iterations == 0:
             handle.servicer.limits.default_iterations = model.spec.default_iterations
-        pipeline = RefinementPipeline(model, catalog, renderers, handle.polish_renderers, polish)
+        pipeline = RefinementPipeline(model, catalog, renderers, handle.polish_renderers, polish,
+                                      pose_readout=cfg.pose_readout or None)
         if cfg.warmup:
             model.warmup((1, 2))
             for object_id in catalog.ids()[:64]:
@@ -177,6 +179,11 @@ def create_server(cfg: ServerConfig, load_in_background: bool = True) -> ServerH
         raise ValueError(f"--keepalive-timeout-s {cfg.keepalive_timeout_s} must be > 0 while --keepalive-s is on")
     if cfg.max_streams < 0:
         raise ValueError(f"--max-streams {cfg.max_streams} must be >= 0 (0: TrackPose refused)")
+    if cfg.pose_readout:
+        try:
+            check_readout(cfg.pose_readout)
+        except ValueError as exc:
+            raise ValueError(f"--pose-readout: {exc}") from None
     telemetry = Telemetry()
     admission = AdmissionController(cfg.workers, cfg.queue_size)
     limits = Limits(cfg.default_iterations, cfg.max_iterations, cfg.max_image_pixels, cfg.max_objects_per_request,

@@ -101,6 +101,13 @@ def test_a_polish_default_above_the_maximum_is_refused_at_startup(default_polish
         create_server(cfg)
 
 
+def test_an_unknown_pose_readout_is_refused_at_startup():
+    from service.server import create_server  # noqa: PLC0415
+
+    with pytest.raises(ValueError, match="--pose-readout: pose readout 'ouija'"):
+        create_server(ServerConfig(port=0, metrics_port=-1, pose_readout="ouija"))
+
+
 def test_gmflow_serve_applies_the_same_precedence(shipped_model_dir):
     """The real server: an environment value is used, and a flag beats the environment."""
     env = {"GMFLOW_MAX_ITERATIONS": "7", "GMFLOW_MAX_OBJECTS_PER_REQUEST": "5"}
