@@ -13,7 +13,7 @@ from gmflow.v1 import refiner_pb2 as pb
 from gmflow.v1 import refiner_pb2_grpc as pb_grpc
 from service import __version__
 from service.client import camera_message, image_message, pose_array, pose_message
-from tests.support import encode_image, make_scenes, pose_error, refine_errors, refine_request
+from tests.support import ServerProcess, encode_image, make_scenes, pose_error, refine_errors, refine_request
 
 NUM_SCENES = 20
 TIMEOUT_S = 30.0
@@ -140,6 +140,22 @@ def test_timings_score_and_request_id_are_filled(stub, scenes, manifest):
 
     generated = stub.RefinePose(refine_request(scenes[1]), timeout=TIMEOUT_S)
     assert len(generated.request_id) >= 8  # the server makes one when the client sends none
+
+
+def test_pose_readout_flag_serves_the_aligned_readout(shipped_model_dir, scenes, demo_catalog, stub):
+    """`--pose-readout flow_pnp_visible_aligned` on the default model: the alignment runs (its
+    stage time is filled; the head-readout server's is 0), the poses differ from the head's,
+    and they still refine most scenes."""
+    with ServerProcess("--pose-readout", "flow_pnp_visible_aligned", model=shipped_model_dir) as proc, \
+            proc.channel() as channel:
+        aligned_stub = pb_grpc.PoseRefinerStub(channel)
+        aligned = aligned_stub.RefinePose(refine_request(scenes[1]), timeout=TIMEOUT_S)
+        head = stub.RefinePose(refine_request(scenes[1]), timeout=TIMEOUT_S)
+        assert aligned.timings.align_ms > 0 and head.timings.align_ms == 0
+        assert not np.array_equal(pose_array(aligned.pose), pose_array(head.pose))
+        before, after = refine_errors(aligned_stub, demo_catalog, scenes[:10], TIMEOUT_S)
+    improved = int(np.sum(after < before - MIN_GAIN_M))
+    assert improved >= 8, f"only {improved}/10 improved: before {before}, after {after}"
 
 
 def test_zero_iterations_uses_the_server_default(stub, scenes):
