@@ -48,12 +48,14 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
         self.model_name = ""
         self.model_sha = ""
         self.input_size = 0
+        self.pose_readout = ""
 
     def attach(self, pipeline: RefinementPipeline, catalog: ObjectCatalog) -> None:
         self.pipeline, self.catalog = pipeline, catalog
         self.model_name = pipeline.model.spec.name
         self.model_sha = pipeline.model.spec.sha256
         self.input_size = pipeline.model.spec.input_size
+        self.pose_readout = pipeline.pose_readout  # the manifest's unless --pose-readout overrides it
 
     # ------------------------------------------------------------ helpers
 
@@ -186,7 +188,7 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
                              default_passes=self.limits.default_passes, max_passes=self.limits.max_passes,
                              default_polish_iterations=self.limits.default_polish_iterations,
                              max_polish_iterations=self.limits.max_polish_iterations,
-                             max_streams=self.streams.limit)
+                             max_streams=self.streams.limit, pose_readout=self.pose_readout)
 
     def TrackPose(self, request_iterator: Iterator[pb.TrackPoseRequest], context) -> Iterator[pb.TrackPoseResponse]:
         """State per stream: object, camera message, iterations, polish iterations and the last pose."""

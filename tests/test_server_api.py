@@ -110,6 +110,7 @@ def test_server_info_reports_model_and_limits(stub, manifest):
     assert info.max_passes >= 2
     assert info.default_polish_iterations == 0  # the polish is opt-in
     assert info.max_polish_iterations >= 1
+    assert info.pose_readout == manifest.get("pose_readout", "head")
 
 
 def test_return_trace_gives_the_pose_after_every_iteration(stub, scenes):
@@ -153,6 +154,8 @@ def test_pose_readout_flag_serves_the_aligned_readout(shipped_model_dir, scenes,
         head = stub.RefinePose(refine_request(scenes[1]), timeout=TIMEOUT_S)
         assert aligned.timings.align_ms > 0 and head.timings.align_ms == 0
         assert not np.array_equal(pose_array(aligned.pose), pose_array(head.pose))
+        info = aligned_stub.GetServerInfo(pb.GetServerInfoRequest(), timeout=TIMEOUT_S)
+        assert info.pose_readout == "flow_pnp_visible_aligned" and info.model == head.model
         before, after = refine_errors(aligned_stub, demo_catalog, scenes[:10], TIMEOUT_S)
     improved = int(np.sum(after < before - MIN_GAIN_M))
     assert improved >= 8, f"only {improved}/10 improved: before {before}, after {after}"

@@ -255,7 +255,7 @@ class GetServerInfoRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class ServerInfo(_message.Message):
-    __slots__ = ("model", "model_sha256", "input_size", "default_iterations", "max_iterations", "max_image_pixels", "max_objects_per_request", "version", "default_track_iterations", "default_passes", "max_passes", "default_polish_iterations", "max_polish_iterations", "max_streams")
+    __slots__ = ("model", "model_sha256", "input_size", "default_iterations", "max_iterations", "max_image_pixels", "max_objects_per_request", "version", "default_track_iterations", "default_passes", "max_passes", "default_polish_iterations", "max_polish_iterations", "max_streams", "pose_readout")
     MODEL_FIELD_NUMBER: _ClassVar[int]
     MODEL_SHA256_FIELD_NUMBER: _ClassVar[int]
     INPUT_SIZE_FIELD_NUMBER: _ClassVar[int]
@@ -270,6 +270,7 @@ class ServerInfo(_message.Message):
     DEFAULT_POLISH_ITERATIONS_FIELD_NUMBER: _ClassVar[int]
     MAX_POLISH_ITERATIONS_FIELD_NUMBER: _ClassVar[int]
     MAX_STREAMS_FIELD_NUMBER: _ClassVar[int]
+    POSE_READOUT_FIELD_NUMBER: _ClassVar[int]
     model: str
     model_sha256: str
     input_size: int
@@ -284,4 +285,5 @@ class ServerInfo(_message.Message):
     default_polish_iterations: int
     max_polish_iterations: int
     max_streams: int
-    def __init__(self, model: _Optional[str] = ..., model_sha256: _Optional[str] = ..., input_size: _Optional[int] = ..., default_iterations: _Optional[int] = ..., max_iterations: _Optional[int] = ..., max_image_pixels: _Optional[int] = ..., max_objects_per_request: _Optional[int] = ..., version: _Optional[str] = ..., default_track_iterations: _Optional[int] = ..., default_passes: _Optional[int] = ..., max_passes: _Optional[int] = ..., default_polish_iterations: _Optional[int] = ..., max_polish_iterations: _Optional[int] = ..., max_streams: _Optional[int] = ...) -> None: ...
+    pose_readout: str
+    def __init__(self, model: _Optional[str] = ..., model_sha256: _Optional[str] = ..., input_size: _Optional[int] = ..., default_iterations: _Optional[int] = ..., max_iterations: _Optional[int] = ..., max_image_pixels: _Optional[int] = ..., max_objects_per_request: _Optional[int] = ..., version: _Optional[str] = ..., default_track_iterations: _Optional[int] = ..., default_passes: _Optional[int] = ..., max_passes: _Optional[int] = ..., default_polish_iterations: _Optional[int] = ..., max_polish_iterations: _Optional[int] = ..., max_streams: _Optional[int] = ..., pose_readout: _Optional[str] = ...) -> None: ...
