@@ -24,11 +24,11 @@ from typing import Callable, Iterator, Sequence
 import numpy as np
 
 from service import geometry as geo
+from service.alignment import align_pose
 from service.catalog import ObjectCatalog
 from service.classical import ClassicalConfig, ClassicalRefiner, RigidObject, polish_config
 from service.errors import InvalidArgument
 from service.model import OnnxRefinerModel
-from service.alignment import align_pose
 from service.readout import (FLOW_PNP_FIRST_STEP, GATED_READOUTS, cells_to_fit, check_readout, confirmed_cells,
                              flow_pnp_pose)
 from service.rendering import FIXED_LIGHTING, RendererPool, SceneItem
