@@ -25,6 +25,8 @@ services:
       GMFLOW_ORT_THREADS: "1"
       GMFLOW_GRACE_S: "10"
       GMFLOW_LOG_JSON: "true"
+      # More accurate poses for ~25 % more latency on the default model (README "Model"):
+      # GMFLOW_POSE_READOUT: flow_pnp_visible_aligned
       # Your own objects / model: uncomment the volumes line below and these two.
       # GMFLOW_OBJECTS: /data/objects
       # GMFLOW_MODEL: /data/model
