@@ -1,0 +1,89 @@
+"""Probe: refine from several starting poses and keep the result the score ranks highest.
+
+The < 0.4 visible failures of the aligned readout barely move from their start
+(``docs/results/occluded_failures_256.txt``: median rotation error 26.7 -> 23.0 deg), so a
+local refinement from one start cannot fix them.  Here every sample is refined, through the
+service's own pipeline (crop, one render per start, N steps, the model's readout, the score),
+from its initial pose and from that pose turned by +-``--angle`` degrees about the camera's x
+and y axes (about the object's origin: out-of-plane turns, the ones the flow resolves worst),
+and the result with the highest score is kept.  Reports ADD(-S)-0.1d recall by visible
+fraction for the initial start alone, the score's pick, and the oracle pick (any start right).
+
+Needs shards with full images (``gmflow synth --split synth-v1``; another ``--seed`` for scenes
+that are not the benchmark's):
+
+``.venv/bin/python scripts/multi_start_probe.py --model models/gmflow-small-256 --data data/held-v1-256``
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from model_export.evaluate import VISIBILITY_BINS, OnnxGMFlowPasses, ProceduralObjects, load_benchmark
+from service import metrics
+from service.pipeline import RefineTarget, StageTimes
+
+
+def turned(pose: np.ndarray, axis: int, degrees: float) -> np.ndarray:
+    """``pose`` (4x4 T_co) with its rotation turned by ``degrees`` about camera axis ``axis``
+    through the object's origin (translation kept)."""
+    rotvec = np.zeros(3)
+    rotvec[axis] = np.deg2rad(degrees)
+    out = pose.copy()
+    out[:3, :3] = cv2.Rodrigues(rotvec)[0] @ pose[:3, :3]
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", required=True)
+    parser.add_argument("--data", required=True)
+    parser.add_argument("--limit", type=int, default=0)
+    parser.add_argument("--iterations", type=int, default=4)
+    parser.add_argument("--angle", type=float, default=20.0, help="the extra starts' turn, degrees")
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args(argv)
+
+    data = load_benchmark(args.data, args.limit)
+    runner = OnnxGMFlowPasses(args.model, args.threads, args.iterations, ProceduralObjects())
+    runner.attach(data)
+    pipeline = runner.pipeline
+    n = len(data["diameter"])
+    variants = ("initial start", "score's pick", "oracle pick")
+    correct = {v: np.zeros(n, bool) for v in variants}
+    seconds = []
+    for i in tqdm(range(n)):
+        batch = {k: v[i:i + 1] for k, v in data.items() if k != "_shards"}
+        object_id = runner.object_id(batch, 0)
+        init, gt = data["pose_init"][i].astype(np.float64), data["pose_gt"][i].astype(np.float64)
+        starts = [init] + [turned(init, axis, sign * args.angle) for axis in (0, 1) for sign in (1, -1)]
+        image, K = runner.images[i], data["K"][i].astype(np.float64)
+        started = time.perf_counter()
+        prepared = [pipeline.prepare(image, K, RefineTarget(object_id, s), StageTimes()) for s in starts]
+        results, _, _ = pipeline.iterate(prepared, args.iterations)
+        seconds.append(time.perf_counter() - started)
+        ok = [metrics.add_or_adds(r.pose, gt, data["points"][i], False) < 0.1 * data["diameter"][i] for r in results]
+        correct["initial start"][i] = ok[0]
+        correct["score's pick"][i] = ok[int(np.argmax([r.score for r in results]))]
+        correct["oracle pick"][i] = any(ok)
+    runner.close()
+    bins = [("all", 0.0, 1.01)] + list(VISIBILITY_BINS)
+    masks = [(name, (data["visib_fract"] >= lo) & (data["visib_fract"] < hi)) for name, lo, hi in bins]
+    print(f"{args.data}, {n} samples, N = {args.iterations}, {len(starts)} starts (initial, +-{args.angle:g} deg about "
+          f"camera x and y), readout {pipeline.pose_readout}")
+    print("ADD(-S)-0.1d recall (%) by visible fraction")
+    print(f"{'':16s}" + "".join(f"{name:>14s}" for name, _ in masks))
+    print(f"{'samples':16s}" + "".join(f"{int(m.sum()):14d}" for _, m in masks))
+    for v in variants:
+        print(f"{v:16s}" + "".join(f"{100 * correct[v][m].mean():14.1f}" for _, m in masks))
+    print(f"all starts per sample (crop, renders, loop, readout, score; {args.threads} threads): "
+          f"median {1e3 * np.median(seconds):.0f} ms")
+
+
+if __name__ == "__main__":
+    main()
