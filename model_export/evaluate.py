@@ -188,7 +188,8 @@ class BenchmarkObjects:
             lo, hi = mesh.bounds
             corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
             self._models[key] = SimpleNamespace(mesh=mesh, points=points, bbox_corners=corners,
-                                                info=SimpleNamespace(diameter=float(diameter)))
+                                                info=SimpleNamespace(diameter=float(diameter),
+                                                                     symmetric=bool(self.objects.symmetries(object_id))))
         return key
 
     def get(self, object_id: str) -> SimpleNamespace:

@@ -6,8 +6,9 @@ local refinement from one start cannot fix them.  Here every sample is refined, 
 service's own pipeline (crop, one render per start, N steps, the model's readout, the score),
 from its initial pose and from that pose turned by +-``--angle`` degrees about the camera's x
 and y axes (about the object's origin: out-of-plane turns, the ones the flow resolves worst),
-and the result with the highest score is kept.  Reports ADD(-S)-0.1d recall by visible
-fraction for the initial start alone, the score's pick, and the oracle pick (any start right).
+and one result is kept: the one the score ranks highest, or the one the most other starts
+converged to (the consensus).  Reports ADD(-S)-0.1d recall by visible fraction for the
+initial start alone, both picks, and the oracle pick (any start right).
 
 Needs shards with full images (``gmflow synth --split synth-v1``; another ``--seed`` for scenes
 that are not the benchmark's):
@@ -20,23 +21,14 @@ from __future__ import annotations
 import argparse
 import time
 
-import cv2
 import numpy as np
 from tqdm import tqdm
 
 from model_export.evaluate import VISIBILITY_BINS, OnnxGMFlowPasses, ProceduralObjects, load_benchmark
 from service import metrics
+from service.errors import InvalidArgument
 from service.pipeline import RefineTarget, StageTimes
-
-
-def turned(pose: np.ndarray, axis: int, degrees: float) -> np.ndarray:
-    """``pose`` (4x4 T_co) with its rotation turned by ``degrees`` about camera axis ``axis``
-    through the object's origin (translation kept)."""
-    rotvec = np.zeros(3)
-    rotvec[axis] = np.deg2rad(degrees)
-    out = pose.copy()
-    out[:3, :3] = cv2.Rodrigues(rotvec)[0] @ pose[:3, :3]
-    return out
+from service.starts import MAX_STARTS, START_TURN_DEG, consensus_pick, start_poses
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -45,7 +37,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--data", required=True)
     parser.add_argument("--limit", type=int, default=0)
     parser.add_argument("--iterations", type=int, default=4)
-    parser.add_argument("--angle", type=float, default=20.0, help="the extra starts' turn, degrees")
+    parser.add_argument("--starts", type=int, default=MAX_STARTS)
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args(argv)
 
@@ -54,28 +46,42 @@ def main(argv: list[str] | None = None) -> None:
     runner.attach(data)
     pipeline = runner.pipeline
     n = len(data["diameter"])
-    variants = ("initial start", "score's pick", "oracle pick")
+    variants = ("initial start", "score's pick", "consensus pick", "oracle pick")
     correct = {v: np.zeros(n, bool) for v in variants}
-    seconds = []
+    seconds, skipped, refused = [], 0, 0
     for i in tqdm(range(n)):
         batch = {k: v[i:i + 1] for k, v in data.items() if k != "_shards"}
         object_id = runner.object_id(batch, 0)
         init, gt = data["pose_init"][i].astype(np.float64), data["pose_gt"][i].astype(np.float64)
-        starts = [init] + [turned(init, axis, sign * args.angle) for axis in (0, 1) for sign in (1, -1)]
         image, K = runner.images[i], data["K"][i].astype(np.float64)
         started = time.perf_counter()
-        prepared = [pipeline.prepare(image, K, RefineTarget(object_id, s), StageTimes()) for s in starts]
+        # as RefinementPipeline.refine: the service refuses an initial pose off the image (the
+        # sample counts as wrong everywhere here) and skips a turned start off it
+        try:
+            prepared = [pipeline.prepare(image, K, RefineTarget(object_id, init), StageTimes())]
+        except InvalidArgument:
+            refused += 1
+            continue
+        for s in start_poses(init, args.starts)[1:]:
+            try:
+                prepared.append(pipeline.prepare(image, K, RefineTarget(object_id, s), StageTimes()))
+            except InvalidArgument:
+                skipped += 1
         results, _, _ = pipeline.iterate(prepared, args.iterations)
         seconds.append(time.perf_counter() - started)
         ok = [metrics.add_or_adds(r.pose, gt, data["points"][i], False) < 0.1 * data["diameter"][i] for r in results]
+        scores = [r.score for r in results]
         correct["initial start"][i] = ok[0]
-        correct["score's pick"][i] = ok[int(np.argmax([r.score for r in results]))]
+        correct["score's pick"][i] = ok[int(np.argmax(scores))]
+        pick = consensus_pick([r.pose for r in results], scores, data["points"][i], data["diameter"][i], False)
+        correct["consensus pick"][i] = ok[pick]
         correct["oracle pick"][i] = any(ok)
     runner.close()
     bins = [("all", 0.0, 1.01)] + list(VISIBILITY_BINS)
     masks = [(name, (data["visib_fract"] >= lo) & (data["visib_fract"] < hi)) for name, lo, hi in bins]
-    print(f"{args.data}, {n} samples, N = {args.iterations}, {len(starts)} starts (initial, +-{args.angle:g} deg about "
-          f"camera x and y), readout {pipeline.pose_readout}")
+    print(f"{args.data}, {n} samples, N = {args.iterations}, {args.starts} starts (service.starts: initial, then "
+          f"+-{START_TURN_DEG:g} deg about camera x and y), readout {pipeline.pose_readout}; {refused} samples' initial pose off the image (refused, counted wrong), "
+          f"{skipped} turned starts off it (skipped)")
     print("ADD(-S)-0.1d recall (%) by visible fraction")
     print(f"{'':16s}" + "".join(f"{name:>14s}" for name, _ in masks))
     print(f"{'samples':16s}" + "".join(f"{int(m.sum()):14d}" for _, m in masks))
