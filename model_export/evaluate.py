@@ -83,12 +83,11 @@ class EvalConfig:
     passes: int = 1  # gmflow/onnx: render-and-refine passes of default_iterations steps each
     polish: int = 0  # gmflow/onnx: classical polish iterations after the last pass
     pose_readout: str = ""  # gmflow/onnx: service.readout.READOUTS; empty = the model manifest's
-    starts: int = 1  # gmflow/onnx: starting poses in the first pass (service.starts)
 
     @property
     def full_image_passes(self) -> bool:
-        """Whether the refiner works pass by pass on the full images (passes, polish or starts)."""
-        return self.passes > 1 or self.polish > 0 or self.starts > 1
+        """Whether the refiner works pass by pass on the full images (passes or polish)."""
+        return self.passes > 1 or self.polish > 0
 
     def columns(self) -> dict[str, int]:
         """Report column -> index into each sample's trail of poses (0 = the initial pose)."""
@@ -102,7 +101,7 @@ class EvalConfig:
         """The column that the headline, BOP metrics and AUROC use."""
         if self.polish:
             return f"polish={self.polish}"
-        return f"pass={self.passes}" if self.full_image_passes else f"N={self.default_iterations}"
+        return f"pass={self.passes}" if self.passes > 1 else f"N={self.default_iterations}"
 
 
 class BatchRefiner(Protocol):
@@ -189,8 +188,7 @@ class BenchmarkObjects:
             lo, hi = mesh.bounds
             corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
             self._models[key] = SimpleNamespace(mesh=mesh, points=points, bbox_corners=corners,
-                                                info=SimpleNamespace(diameter=float(diameter),
-                                                                     symmetric=bool(self.objects.symmetries(object_id))))
+                                                info=SimpleNamespace(diameter=float(diameter)))
         return key
 
     def get(self, object_id: str) -> SimpleNamespace:
@@ -201,18 +199,14 @@ class OnnxGMFlowPasses(OnnxGMFlow):
     """The service's multi-pass refinement: pass 1 on the benchmark's crop and render (as
     :class:`OnnxGMFlow`), then ``another_pass`` from the full image, then (``polish`` > 0) the
     classical polish.  ``refine`` returns the pose after each pass (each of ``steps``
-    iterations) and after the polish instead of after each iteration.  ``starts`` > 1: pass 1
-    as the service runs it, from the full image and that many starting poses
-    (``RefinementPipeline.refine``); a sample whose initial pose projects outside the full
-    image (the service refuses such a request) gets the stored crop's single start instead."""
+    iterations) and after the polish instead of after each iteration."""
 
     def __init__(self, model_dir: str, threads: int, steps: int, objects: "ProceduralObjects | CatalogObjects",
-                 polish: int = 0, pose_readout: str = "", starts: int = 1) -> None:
+                 polish: int = 0, pose_readout: str = "") -> None:
         from service.rendering import RendererPool  # noqa: PLC0415
 
         super().__init__(model_dir, threads, pose_readout)
         self.steps = steps
-        self.starts = starts
         self.polish_iterations = polish
         self.pipeline.catalog = self.catalog = BenchmarkObjects(objects)
         self.pipeline.renderers = RendererPool(self.model.spec.input_size, self.model.spec.input_size)
@@ -227,10 +221,7 @@ class OnnxGMFlowPasses(OnnxGMFlow):
     def refine(self, batch: dict[str, np.ndarray], iterations: int) -> tuple[list[np.ndarray], np.ndarray]:
         """``iterations`` = the columns after the initial pose: the passes, then the polish."""
         passes = iterations - (1 if self.polish_iterations else 0)
-        if self.starts > 1:
-            results = [self._first_pass_from_starts(batch, j) for j in range(len(batch["index"]))]
-        else:
-            results, _, _ = self.pipeline.iterate(self.prepared(batch), self.steps)
+        results, _, _ = self.pipeline.iterate(self.prepared(batch), self.steps)
         per_pass = [np.stack([r.pose for r in results])]
         for _ in range(1, passes):
             for j, index in enumerate(batch["index"]):
@@ -243,17 +234,6 @@ class OnnxGMFlowPasses(OnnxGMFlow):
                                                   [results[j]], self.polish_iterations)[0]
             per_pass.append(np.stack([r.pose for r in results]))
         return per_pass, np.array([r.score for r in results])
-
-    def _first_pass_from_starts(self, batch: dict[str, np.ndarray], j: int):
-        from service.errors import InvalidArgument  # noqa: PLC0415
-
-        target = RefineTarget(self.object_id(batch, j), batch["pose_init"][j].astype(np.float64))
-        try:
-            return self.pipeline.refine(self.images[int(batch["index"][j])], batch["K"][j].astype(np.float64), [target],
-                                        self.steps, starts=self.starts)[0][0]
-        except InvalidArgument:
-            one = {k: v[j:j + 1] for k, v in batch.items()}
-            return self.pipeline.iterate(self.prepared(one), self.steps)[0][0]
 
     def close(self) -> None:
         self.pipeline.renderers.close()
@@ -300,7 +280,7 @@ class InitialPoses:
 
 def make_refiner(cfg: EvalConfig, objects: "ProceduralObjects | CatalogObjects | None" = None) -> BatchRefiner:
     if cfg.full_image_passes and (cfg.method != "gmflow" or cfg.backend != "onnx"):
-        raise ValueError("--passes, --polish and --starts apply to --method gmflow --backend onnx (the service's loop) only")
+        raise ValueError("--passes and --polish apply to --method gmflow --backend onnx (the service's loop) only")
     if cfg.pose_readout and (cfg.method != "gmflow" or cfg.backend != "onnx"):
         raise ValueError("--pose-readout applies to --method gmflow --backend onnx (the service's loop) only")
     if cfg.method == "init":
@@ -311,10 +291,9 @@ def make_refiner(cfg: EvalConfig, objects: "ProceduralObjects | CatalogObjects |
         return ShardClassicalRefiner()
     if cfg.backend == "onnx" and cfg.full_image_passes:
         if objects is None:
-            raise ValueError("--passes, --polish and --starts render the objects again: a BOP set needs --meshes "
+            raise ValueError("--passes and --polish render the objects again: a BOP set needs --meshes "
                              "(its models folder)")
-        return OnnxGMFlowPasses(cfg.model, cfg.threads, cfg.default_iterations, objects, cfg.polish, cfg.pose_readout,
-                                cfg.starts)
+        return OnnxGMFlowPasses(cfg.model, cfg.threads, cfg.default_iterations, objects, cfg.polish, cfg.pose_readout)
     if cfg.backend == "onnx":
         return OnnxGMFlow(cfg.model, cfg.threads, cfg.pose_readout)
     if cfg.backend == "torch":
@@ -583,8 +562,6 @@ def summarize(err: SampleErrors, cfg: EvalConfig) -> dict:
         "seconds_note": f"wall time of the refiner per sample at batch {cfg.batch_size}, {cfg.threads} threads, "
                         + (f"{cfg.passes} passes of N={cfg.default_iterations}"
                            + (f" and {cfg.polish} polish iterations" if cfg.polish else "")
-                           + (f", {cfg.starts} starts in the first pass (its crop and renders included)"
-                              if cfg.starts > 1 else "")
                            + " (the first pass's crop and render excluded, the others' included)"
                            if cfg.full_image_passes else
                            f"N={max(cfg.iterations)} (crop and render excluded: see gmflow bench)"),
@@ -709,8 +686,6 @@ def main(argv: list[str] | None = None) -> None:
                         help="render-and-refine passes of --default-iterations steps (gmflow/onnx; needs full images)")
     parser.add_argument("--polish", type=int, default=0,
                         help="classical polish iterations after the last pass (gmflow/onnx; needs full images)")
-    parser.add_argument("--starts", type=int, default=1,
-                        help="starting poses in the first pass, the consensus kept (gmflow/onnx; needs full images)")
     parser.add_argument("--pose-readout", choices=READOUTS, default=None,
                         help="which pose each step reports (gmflow/onnx; default: the model manifest's pose_readout)")
     args = parser.parse_args(argv)
@@ -718,7 +693,7 @@ def main(argv: list[str] | None = None) -> None:
                      checkpoint=args.checkpoint, iterations=tuple(int(x) for x in args.iterations.split(",")),
                      default_iterations=args.default_iterations, batch_size=args.batch_size, limit=args.limit,
                      threads=args.threads, out=args.out, name=args.name, meshes=args.meshes, passes=args.passes,
-                     polish=args.polish, pose_readout=args.pose_readout or "", starts=args.starts)
+                     polish=args.polish, pose_readout=args.pose_readout or "")
     report = evaluate(cfg, command="python -m model_export.evaluate " + " ".join(argv if argv is not None else sys.argv[1:]))
     print(markdown(report))
     print(f"wrote {report['out']}")

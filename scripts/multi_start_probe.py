@@ -8,7 +8,8 @@ from its initial pose and from that pose turned by +-``--angle`` degrees about t
 and y axes (about the object's origin: out-of-plane turns, the ones the flow resolves worst),
 and one result is kept: the one the score ranks highest, or the one the most other starts
 converged to (the consensus).  Reports ADD(-S)-0.1d recall by visible fraction for the
-initial start alone, both picks, and the oracle pick (any start right).
+initial start alone, both picks, and the oracle pick (any start right).  A start whose object
+projects outside the image is skipped; a sample whose initial pose does is counted wrong.
 
 Needs shards with full images (``gmflow synth --split synth-v1``; another ``--seed`` for scenes
 that are not the benchmark's):
@@ -21,6 +22,7 @@ from __future__ import annotations
 import argparse
 import time
 
+import cv2
 import numpy as np
 from tqdm import tqdm
 
@@ -28,7 +30,24 @@ from model_export.evaluate import VISIBILITY_BINS, OnnxGMFlowPasses, ProceduralO
 from service import metrics
 from service.errors import InvalidArgument
 from service.pipeline import RefineTarget, StageTimes
-from service.starts import MAX_STARTS, START_TURN_DEG, consensus_pick, start_poses
+
+
+def turned(pose: np.ndarray, axis: int, degrees: float) -> np.ndarray:
+    """``pose`` (4x4 T_co) with its rotation turned by ``degrees`` about camera axis ``axis``
+    through the object's origin (translation kept)."""
+    rotvec = np.zeros(3)
+    rotvec[axis] = np.deg2rad(degrees)
+    out = pose.copy()
+    out[:3, :3] = cv2.Rodrigues(rotvec)[0] @ pose[:3, :3]
+    return out
+
+
+def consensus_pick(results, points: np.ndarray, radius: float) -> int:
+    """The result that the most starts' results agree with (ADD between the two poses below
+    ``radius``, itself included), ties broken by the score: where the starts converge to one pose."""
+    poses = [r.pose for r in results]
+    votes = [sum(metrics.add_or_adds(p, q, points, False) < radius for q in poses) for p in poses]
+    return max(range(len(results)), key=lambda k: (votes[k], results[k].score))
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -37,7 +56,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--data", required=True)
     parser.add_argument("--limit", type=int, default=0)
     parser.add_argument("--iterations", type=int, default=4)
-    parser.add_argument("--starts", type=int, default=MAX_STARTS)
+    parser.add_argument("--angle", type=float, default=20.0, help="the extra starts' turn, degrees")
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args(argv)
 
@@ -53,35 +72,33 @@ def main(argv: list[str] | None = None) -> None:
         batch = {k: v[i:i + 1] for k, v in data.items() if k != "_shards"}
         object_id = runner.object_id(batch, 0)
         init, gt = data["pose_init"][i].astype(np.float64), data["pose_gt"][i].astype(np.float64)
+        starts = [init] + [turned(init, axis, sign * args.angle) for axis in (0, 1) for sign in (1, -1)]
         image, K = runner.images[i], data["K"][i].astype(np.float64)
         started = time.perf_counter()
-        # as RefinementPipeline.refine: the service refuses an initial pose off the image (the
-        # sample counts as wrong everywhere here) and skips a turned start off it
-        try:
-            prepared = [pipeline.prepare(image, K, RefineTarget(object_id, init), StageTimes())]
-        except InvalidArgument:
-            refused += 1
-            continue
-        for s in start_poses(init, args.starts)[1:]:
+        prepared = []
+        for s in starts:
             try:
                 prepared.append(pipeline.prepare(image, K, RefineTarget(object_id, s), StageTimes()))
             except InvalidArgument:
+                if s is init:
+                    break  # the service would refuse this request: counted wrong
                 skipped += 1
+        if not prepared or prepared[0].target.initial_pose is not init:
+            refused += 1
+            continue
         results, _, _ = pipeline.iterate(prepared, args.iterations)
         seconds.append(time.perf_counter() - started)
         ok = [metrics.add_or_adds(r.pose, gt, data["points"][i], False) < 0.1 * data["diameter"][i] for r in results]
-        scores = [r.score for r in results]
         correct["initial start"][i] = ok[0]
-        correct["score's pick"][i] = ok[int(np.argmax(scores))]
-        pick = consensus_pick([r.pose for r in results], scores, data["points"][i], data["diameter"][i], False)
-        correct["consensus pick"][i] = ok[pick]
+        correct["score's pick"][i] = ok[int(np.argmax([r.score for r in results]))]
+        correct["consensus pick"][i] = ok[consensus_pick(results, data["points"][i], 0.1 * data["diameter"][i])]
         correct["oracle pick"][i] = any(ok)
     runner.close()
     bins = [("all", 0.0, 1.01)] + list(VISIBILITY_BINS)
     masks = [(name, (data["visib_fract"] >= lo) & (data["visib_fract"] < hi)) for name, lo, hi in bins]
-    print(f"{args.data}, {n} samples, N = {args.iterations}, {args.starts} starts (service.starts: initial, then "
-          f"+-{START_TURN_DEG:g} deg about camera x and y), readout {pipeline.pose_readout}; {refused} samples' initial pose off the image (refused, counted wrong), "
-          f"{skipped} turned starts off it (skipped)")
+    print(f"{args.data}, {n} samples, N = {args.iterations}, {len(starts)} starts (initial, +-{args.angle:g} deg about "
+          f"camera x and y), readout {pipeline.pose_readout}; {refused} initial poses off the image (counted wrong), "
+          f"{skipped} starts skipped")
     print("ADD(-S)-0.1d recall (%) by visible fraction")
     print(f"{'':16s}" + "".join(f"{name:>14s}" for name, _ in masks))
     print(f"{'samples':16s}" + "".join(f"{int(m.sum()):14d}" for _, m in masks))

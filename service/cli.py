@@ -64,8 +64,7 @@ def _cmd_refine(args: argparse.Namespace) -> int:
     with _client(args) as client:
         try:
             result = client.refine_pose(data, K, args.object, pose0, iterations=args.iterations, return_trace=args.trace,
-                                        passes=args.passes, polish_iterations=args.polish_iterations,
-                                        starts=args.starts)
+                                        passes=args.passes, polish_iterations=args.polish_iterations)
         except grpc.RpcError as err:
             print(f"{err.code().name}: {err.details()}", file=sys.stderr)
             return 1
@@ -145,8 +144,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--passes", type=int, default=0, help="render-and-refine passes (0 = server default)")
     p.add_argument("--polish-iterations", type=int, default=None,
                    help="classical polish iterations after the last pass (0 = off; default: server default)")
-    p.add_argument("--starts", type=int, default=0,
-                   help="starting poses in the first pass, the consensus kept (0 = server default; README \"Starts\")")
     p.add_argument("--trace", action="store_true")
     p.add_argument("--overlay", default="", help="write a PNG with the outline at the initial (red) and refined (green) pose")
     p.add_argument("--objects", default="", help="objects folder (for --overlay)")

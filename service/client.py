@@ -135,23 +135,21 @@ class PoseRefinerClient:
 
     def refine_pose(self, image: np.ndarray | bytes, K: np.ndarray, object_id: str, initial_pose: np.ndarray,
                     iterations: int = 0, return_trace: bool = False, timeout_s: float | None = None,
-                    request_id: str = "", passes: int = 0, polish_iterations: int | None = None,
-                    starts: int = 0) -> Refined:
-        """``passes`` and ``starts`` 0 and ``polish_iterations`` None ask for the server's defaults."""
+                    request_id: str = "", passes: int = 0, polish_iterations: int | None = None) -> Refined:
+        """``passes`` 0 and ``polish_iterations`` None ask for the server's defaults."""
         req = pb.RefinePoseRequest(object_id=object_id, image=image_message(image), camera=camera_message(K),
                                    initial_pose=pose_message(initial_pose), iterations=iterations,
                                    return_trace=return_trace, request_id=request_id, passes=passes,
-                                   polish_iterations=polish_iterations, starts=starts)
+                                   polish_iterations=polish_iterations)
         resp = self.stub.RefinePose(req, timeout=timeout_s or self.timeout_s)
         return Refined(pose_array(resp.pose), resp.score, [pose_array(p) for p in resp.trace], _timings(resp.timings),
                        resp.iterations_run, resp.request_id, object_id, resp.passes_run, resp.polish_updates)
 
     def refine_poses(self, image: np.ndarray | bytes, K: np.ndarray, objects: Iterable[tuple[str, np.ndarray]],
                      iterations: int = 0, return_trace: bool = False, timeout_s: float | None = None,
-                     passes: int = 0, polish_iterations: int | None = None, starts: int = 0) -> list[Refined]:
+                     passes: int = 0, polish_iterations: int | None = None) -> list[Refined]:
         req = pb.RefinePosesRequest(image=image_message(image), camera=camera_message(K), iterations=iterations,
                                     return_trace=return_trace, passes=passes, polish_iterations=polish_iterations,
-                                    starts=starts,
                                     objects=[pb.ObjectPose(object_id=o, initial_pose=pose_message(p)) for o, p in objects])
         resp = self.stub.RefinePoses(req, timeout=timeout_s or self.timeout_s)
         timings = _timings(resp.timings)

@@ -53,10 +53,6 @@ class ServerConfig:
     # Which pose each step reports (service.readout.READOUTS); "" = the model manifest's.  E.g.
     # flow_pnp_visible_aligned on the default model: more accurate, slower (README "Model").
     pose_readout: str = ""
-    # Starting poses in the first pass when a request leaves `starts` 0 (1: the initial pose
-    # alone), and the most a request may ask for (service.starts.MAX_STARTS at most).
-    default_starts: int = 1
-    max_starts: int = 5
     # HTTP/2 keepalive: the server pings a connection idle this long and closes it when the
     # ping is not answered within keepalive_timeout_s.  That is how a peer that vanished
     # without closing its TCP connection (power cut, cable pulled) gives back its open

@@ -312,16 +312,14 @@ class RequestSet:
         items = [[fix(m) for m in item] if self.rpc == "TrackPose" else fix(item) for item in self.items]
         return RequestSet(self.rpc, items)
 
-    def with_passes(self, passes: int | None = None, polish_iterations: int | None = None,
-                    starts: int | None = None) -> "RequestSet":
-        """A copy whose requests ask for ``passes`` render-and-refine passes (0 = server default),
-        ``polish_iterations`` polish iterations and ``starts`` starting poses; None leaves a field
-        as it is.  TrackPose has no passes or starts (its frames are refined once each, from the
-        last frame's pose); its polish is set in TrackStart."""
-        if passes is None and polish_iterations is None and starts is None:
+    def with_passes(self, passes: int | None = None, polish_iterations: int | None = None) -> "RequestSet":
+        """A copy whose requests ask for ``passes`` render-and-refine passes (0 = server default)
+        and ``polish_iterations`` polish iterations; None leaves a field as it is.  TrackPose
+        has no passes (its frames are refined once each); its polish is set in TrackStart."""
+        if passes is None and polish_iterations is None:
             return self
-        if self.rpc == "TrackPose" and (passes is not None or starts is not None):
-            raise ValueError("--passes and --starts apply to RefinePose and RefinePoses, not TrackPose")
+        if self.rpc == "TrackPose" and passes is not None:
+            raise ValueError("--passes applies to RefinePose and RefinePoses, not TrackPose")
 
         def fix(msg):
             msg = type(msg).FromString(msg.SerializeToString())
@@ -331,8 +329,6 @@ class RequestSet:
                 return msg
             if passes is not None:
                 msg.passes = passes
-            if starts is not None:
-                msg.starts = starts
             if polish_iterations is not None:
                 msg.polish_iterations = polish_iterations
             return msg
@@ -680,8 +676,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                      help="refinement steps per request (default: server default; a recorded file keeps its own)")
     req.add_argument("--passes", type=int, default=None,
                      help="render-and-refine passes per RefinePose(s) request (default: server default)")
-    req.add_argument("--starts", type=int, default=None,
-                     help="starting poses per RefinePose(s) request (default: server default)")
     req.add_argument("--polish-iterations", type=int, default=None,
                      help="classical polish iterations per RefinePose(s) request or TrackPose frame "
                           "(default: server default)")
@@ -705,7 +699,7 @@ def requests_from(args: argparse.Namespace) -> RequestSet:
     else:
         requests = generate_requests(args.objects, args.rpc, args.scenes, args.iterations or 0,
                                      args.objects_per_request, args.track_frames, args.encoding, args.seed)
-    return requests.with_passes(args.passes, args.polish_iterations, args.starts)
+    return requests.with_passes(args.passes, args.polish_iterations)
 
 
 def run_loadtest(args: argparse.Namespace) -> int:

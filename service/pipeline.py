@@ -32,7 +32,6 @@ from service.model import OnnxRefinerModel
 from service.readout import (FLOW_PNP_FIRST_STEP, GATED_READOUTS, cells_to_fit, check_readout, confirmed_cells,
                              flow_pnp_pose)
 from service.rendering import FIXED_LIGHTING, RendererPool, SceneItem
-from service.starts import consensus_pick, start_poses
 
 # Score = exp(-consistency / SCORE_SCALE_PX) x the share of rendered cells the image confirms:
 # consistency is the mean disagreement (crop pixels) between the network's last intermediate
@@ -154,7 +153,6 @@ class RefinementPipeline:
         field_prefixes: Sequence[str] | None = None,
         passes: int = 1,
         polish_iterations: int = 0,
-        starts: int = 1,
     ) -> tuple[list[RefinementResult], StageTimes, int]:
         """Refine every target in ``image`` (H, W, 3 uint8) with intrinsics ``K``.
 
@@ -163,27 +161,14 @@ class RefinementPipeline:
         refines from there (``iterations`` steps per pass; the trace runs on across passes).
         Why it helps: a single render can only be compared at the initial pose's scale, and
         depth (the object's scale in the crop) is where single-pass refinements fail.
-        ``polish_iterations`` > 0 runs :meth:`polish` after the last pass.  ``starts`` > 1
-        refines each target from that many starting poses in the first pass and keeps the
-        result most of them converge to (``service.starts``); later passes go on from it.
+        ``polish_iterations`` > 0 runs :meth:`polish` after the last pass.
         Returns results in the order of ``targets``, the stage times and the number of
         iterations run per pass.
         """
         times = times or StageTimes()
         prefixes = field_prefixes or ["initial_pose"] * len(targets)
-        prepared, owner = [], []  # owner[j]: the target prepared[j] starts
-        for i, (t, p) in enumerate(zip(targets, prefixes)):
-            prepared.append(self.prepare(image, K, t, times, p))  # the initial pose: errors name its field
-            owner.append(i)
-            for pose in start_poses(t.initial_pose, starts)[1:]:
-                try:
-                    prepared.append(self.prepare(image, K, RefineTarget(t.object_id, pose), times, p))
-                    owner.append(i)
-                except InvalidArgument:
-                    pass  # a turned start that leaves the image: the others still run
+        prepared = [self.prepare(image, K, t, times, p) for t, p in zip(targets, prefixes)]
         results, times, n = self.iterate(prepared, iterations, return_trace, check, times)
-        if starts > 1:
-            results = [self._consensus([r for r, o in zip(results, owner) if o == i]) for i in range(len(targets))]
         for _ in range(1, passes):
             results, more = self.another_pass(image, K, results, iterations, return_trace, check, times)
             if not more:
@@ -191,13 +176,6 @@ class RefinementPipeline:
         if polish_iterations:
             results = self.polish(image, K, results, polish_iterations, return_trace, check, times)
         return results, times, n
-
-    def _consensus(self, results: Sequence[RefinementResult]) -> RefinementResult:
-        """Of one object's results from several starts, the one most of them agree with."""
-        obj = self.catalog.get(results[0].object_id)
-        k = consensus_pick([r.pose for r in results], [r.score for r in results], obj.points, obj.info.diameter,
-                           obj.info.symmetric)
-        return results[k]
 
     def polish(
         self,

@@ -28,7 +28,6 @@ from service.pipeline import RefinementPipeline
 from service.readout import check_readout
 from service.rendering import RendererPool
 from service.servicer import Limits, PoseRefinerServicer
-from service.starts import MAX_STARTS
 from service.telemetry import Telemetry
 
 log = logging.getLogger(__name__)
@@ -180,9 +179,6 @@ def create_server(cfg: ServerConfig, load_in_background: bool = True) -> ServerH
         raise ValueError(f"--keepalive-timeout-s {cfg.keepalive_timeout_s} must be > 0 while --keepalive-s is on")
     if cfg.max_streams < 0:
         raise ValueError(f"--max-streams {cfg.max_streams} must be >= 0 (0: TrackPose refused)")
-    if not 1 <= cfg.default_starts <= cfg.max_starts <= MAX_STARTS:
-        raise ValueError(f"--default-starts {cfg.default_starts} and --max-starts {cfg.max_starts} must satisfy "
-                         f"1 <= default <= max <= {MAX_STARTS}")
     if cfg.pose_readout:
         try:
             check_readout(cfg.pose_readout)
@@ -193,8 +189,7 @@ def create_server(cfg: ServerConfig, load_in_background: bool = True) -> ServerH
     limits = Limits(cfg.default_iterations, cfg.max_iterations, cfg.max_image_pixels, cfg.max_objects_per_request,
                     track_iterations=cfg.track_iterations, default_passes=cfg.default_passes,
                     max_passes=cfg.max_passes, default_polish_iterations=cfg.default_polish_iterations,
-                    max_polish_iterations=cfg.max_polish_iterations, default_starts=cfg.default_starts,
-                    max_starts=cfg.max_starts)
+                    max_polish_iterations=cfg.max_polish_iterations)
     streams = StreamSlots(cfg.max_streams)
     servicer = PoseRefinerServicer(limits, admission, telemetry, streams)
     # Threads for the admitted unary calls, the open streams and a reserve (EXTRA_THREADS) for

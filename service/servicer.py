@@ -34,8 +34,6 @@ class Limits:
     max_passes: int = 4
     default_polish_iterations: int = 0
     max_polish_iterations: int = 3
-    default_starts: int = 1
-    max_starts: int = 5
 
 
 class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
@@ -88,10 +86,6 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
         # create_server checks 1 <= default_passes <= max_passes
         return convert.count_from(requested, self.limits.default_passes, self.limits.max_passes, "passes")
 
-    def _starts(self, requested: int) -> int:
-        # create_server checks 1 <= default_starts <= max_starts <= service.starts.MAX_STARTS
-        return convert.count_from(requested, self.limits.default_starts, self.limits.max_starts, "starts")
-
     def _polish_iterations(self, request: pb.RefinePoseRequest | pb.RefinePosesRequest | pb.TrackStart,
                            path: str = "") -> int:
         # create_server checks 0 <= default_polish_iterations <= max_polish_iterations
@@ -104,8 +98,7 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
         return object_id
 
     def _run(self, context, decode: Callable[[], tuple[np.ndarray, np.ndarray]], targets: list[RefineTarget],
-             iterations: int, return_trace: bool, prefixes: list[str], passes: int = 1, polish_iterations: int = 0,
-             starts: int = 1):
+             iterations: int, return_trace: bool, prefixes: list[str], passes: int = 1, polish_iterations: int = 0):
         pipeline, _ = self._ready()
         t0 = time.perf_counter()
         check = self._checker(context)
@@ -116,7 +109,7 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
             with times.stage("decode"):
                 image, K = decode()
             results, times, n = pipeline.refine(image, K, targets, iterations, return_trace, check, times, prefixes,
-                                                passes, polish_iterations, starts)
+                                                passes, polish_iterations)
         self.telemetry.observe_stages(times)
         self.telemetry.refined.inc(len(results))
         self.telemetry.iterations.inc(n * sum(r.passes for r in results))
@@ -141,9 +134,8 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
         iterations = self._iterations(request.iterations)
         passes = self._passes(request.passes)
         polish = self._polish_iterations(request)
-        starts = self._starts(request.starts)
         results, timings, n = self._run(context, self._decoder(request.image, request.camera), [target], iterations,
-                                        request.return_trace, ["initial_pose"], passes, polish, starts)
+                                        request.return_trace, ["initial_pose"], passes, polish)
         r = results[0]
         from service.logs import request_id  # noqa: PLC0415
 
@@ -167,9 +159,8 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
         iterations = self._iterations(request.iterations)
         passes = self._passes(request.passes)
         polish = self._polish_iterations(request)
-        starts = self._starts(request.starts)
         results, timings, n = self._run(context, self._decoder(request.image, request.camera), targets, iterations,
-                                        request.return_trace, prefixes, passes, polish, starts)
+                                        request.return_trace, prefixes, passes, polish)
         from service.logs import request_id  # noqa: PLC0415
 
         return pb.RefinePosesResponse(results=[convert.result_to_object(r) for r in results], timings=timings,
@@ -197,8 +188,7 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
                              default_passes=self.limits.default_passes, max_passes=self.limits.max_passes,
                              default_polish_iterations=self.limits.default_polish_iterations,
                              max_polish_iterations=self.limits.max_polish_iterations,
-                             max_streams=self.streams.limit, pose_readout=self.pose_readout,
-                             default_starts=self.limits.default_starts, max_starts=self.limits.max_starts)
+                             max_streams=self.streams.limit, pose_readout=self.pose_readout)
 
     def TrackPose(self, request_iterator: Iterator[pb.TrackPoseRequest], context) -> Iterator[pb.TrackPoseResponse]:
         """State per stream: object, camera message, iterations, polish iterations and the last pose."""

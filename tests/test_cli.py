@@ -109,17 +109,6 @@ def test_refine_passes_the_polish_flag_through(server, scene, scene_files):
     assert polished["polish_updates"] in (0, 1) and polished["timings_ms"]["polish_ms"] > 0
 
 
-def test_refine_passes_the_starts_flag_through(server, scene, scene_files):
-    image_path, pose_path = scene_files
-    args = ("refine", "--target", server.target, "--image", str(image_path), "--object", scene.object_ids[0],
-            "--pose", f"@{pose_path}", *intrinsics_flags(scene.K))
-    plain = parse_json_output(gmflow(*args))
-    several = parse_json_output(gmflow(*args, "--starts", "3"))
-    assert several["timings_ms"]["render_ms"] > 1.5 * plain["timings_ms"]["render_ms"]  # three renders, not one
-    refused = gmflow(*args, "--starts", "9")
-    assert refused.returncode != 0 and "INVALID_ARGUMENT" in refused.stderr and "starts" in refused.stderr
-
-
 def test_refine_fails_with_the_status_for_an_unknown_object(server, scene, scene_files):
     image_path, pose_path = scene_files
     result = gmflow("refine", "--target", server.target, "--image", str(image_path), "--object", "4040",

@@ -116,11 +116,3 @@ def test_gmflow_serve_applies_the_same_precedence(shipped_model_dir):
             info = pb_grpc.PoseRefinerStub(channel).GetServerInfo(pb.GetServerInfoRequest(), timeout=10)
     assert info.max_iterations == 9
     assert info.max_objects_per_request == 5
-
-
-@pytest.mark.parametrize("default_starts, max_starts", [(0, 5), (3, 2), (1, 6)])
-def test_start_counts_out_of_range_are_refused_at_startup(default_starts, max_starts):
-    from service.server import create_server  # noqa: PLC0415
-
-    with pytest.raises(ValueError, match="--default-starts"):
-        create_server(ServerConfig(port=0, metrics_port=-1, default_starts=default_starts, max_starts=max_starts))

@@ -163,19 +163,6 @@ def test_evaluate_with_passes_reports_one_column_per_pass(tiny_set, tmp_path):
     assert report["add_recall_pct"]["ADD-0.1d all"]["pass=1"] == single["add_recall_pct"]["ADD-0.1d all"]["N=2"]
 
 
-def test_evaluate_with_starts_runs_the_services_multi_start_first_pass(tiny_set, tmp_path):
-    """--starts 3: one column (pass=1), from the full images through RefinementPipeline.refine
-    with three starts; different poses from the single start's."""
-    _evaluate_n2(tiny_set, tmp_path / "one")
-    report = _evaluate_n2(tiny_set, tmp_path / "three", starts=3)
-    assert list(report["add_recall_pct"]["ADD-0.1d all"]) == ["init", "pass=1", "count"]
-    assert "3 starts in the first pass" in report["seconds_note"]
-    one, three = np.load(tmp_path / "one" / "errors.npz"), np.load(tmp_path / "three" / "errors.npz")
-    assert three["add"].shape == (SAMPLES, 2)
-    np.testing.assert_allclose(three["add"][:, 0], one["add"][:, 0])  # the same initial poses
-    assert not np.allclose(three["add"][:, 1], one["add"][:, 2])
-
-
 def test_evaluate_with_polish_adds_one_column_after_the_passes(tiny_set, tmp_path):
     """--polish 1 after one pass: columns init, pass=1, polish=1; pass 1 is the single-pass
     result and the headline (BOP, default column) is the polished one."""

@@ -109,10 +109,6 @@ def test_with_passes_sets_the_field_on_copies_and_refuses_track_streams():
     assert [m.passes for m in requests.items] == [0, 0, 0]  # the original is untouched
     with pytest.raises(ValueError, match="TrackPose"):
         RequestSet("TrackPose", [[pb.TrackPoseRequest(start=pb.TrackStart(object_id="1"))]]).with_passes(2)
-    five = requests.with_passes(starts=5)
-    assert [(m.passes, m.starts) for m in five.items] == [(0, 5)] * 3
-    with pytest.raises(ValueError, match="--starts"):
-        RequestSet("TrackPose", [[pb.TrackPoseRequest(start=pb.TrackStart(object_id="1"))]]).with_passes(starts=3)
 
 
 def test_with_passes_sets_polish_iterations_with_presence():

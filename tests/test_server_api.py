@@ -111,7 +111,6 @@ def test_server_info_reports_model_and_limits(stub, manifest):
     assert info.default_polish_iterations == 0  # the polish is opt-in
     assert info.max_polish_iterations >= 1
     assert info.pose_readout == manifest.get("pose_readout", "head")
-    assert (info.default_starts, info.max_starts) == (1, 5)  # one start unless asked
 
 
 def test_return_trace_gives_the_pose_after_every_iteration(stub, scenes):
@@ -160,17 +159,6 @@ def test_pose_readout_flag_serves_the_aligned_readout(shipped_model_dir, scenes,
         before, after = refine_errors(aligned_stub, demo_catalog, scenes[:10], TIMEOUT_S)
     improved = int(np.sum(after < before - MIN_GAIN_M))
     assert improved >= 8, f"only {improved}/10 improved: before {before}, after {after}"
-
-
-def test_starts_refine_from_several_poses_and_answer_with_one(stub, scenes, demo_catalog):
-    """`starts: 5` runs five first-pass refinements (five renders) and answers with one pose."""
-    one = stub.RefinePose(refine_request(scenes[3]), timeout=TIMEOUT_S)
-    five = stub.RefinePose(refine_request(scenes[3], starts=5), timeout=TIMEOUT_S)
-    assert five.passes_run == 1 and five.iterations_run == one.iterations_run
-    assert five.timings.render_ms > 2 * one.timings.render_ms  # five renders against one
-    gt = scenes[3].poses_gt[0]
-    assert pose_error(demo_catalog, scenes[3].object_ids[0], pose_array(five.pose), gt) < \
-        pose_error(demo_catalog, scenes[3].object_ids[0], scenes[3].poses_init[0], gt)
 
 
 def test_zero_iterations_uses_the_server_default(stub, scenes):

@@ -25,7 +25,6 @@ from tests.support import ServerProcess, encode_image, make_scenes, refine_reque
 MAX_ITERATIONS = 8
 MAX_PASSES = 4  # the server default
 MAX_POLISH = 3  # the server default
-MAX_STARTS = 5  # the server default
 MAX_OBJECTS = 3
 MAX_PIXELS = 640 * 480
 MAX_MESSAGE_MB = 1  # a raw 640x480 image (0.92 MB) still fits
@@ -194,7 +193,6 @@ REFINE_POSE_CASES = [
     Case("passes above the maximum", _set("passes", MAX_PASSES + 1), INVALID, "passes", f"maximum of {MAX_PASSES}"),
     Case("polish iterations above the maximum", _set("polish_iterations", MAX_POLISH + 1), INVALID,
          "polish_iterations", f"maximum of {MAX_POLISH}"),
-    Case("starts above the maximum", _set("starts", MAX_STARTS + 1), INVALID, "starts", f"maximum of {MAX_STARTS}"),
 ]
 
 

@@ -71,7 +71,7 @@ class StageTimings(_message.Message):
     def __init__(self, queue_ms: _Optional[float] = ..., decode_ms: _Optional[float] = ..., crop_ms: _Optional[float] = ..., render_ms: _Optional[float] = ..., encode_ms: _Optional[float] = ..., step_ms: _Optional[float] = ..., project_ms: _Optional[float] = ..., score_ms: _Optional[float] = ..., total_ms: _Optional[float] = ..., polish_ms: _Optional[float] = ..., align_ms: _Optional[float] = ...) -> None: ...
 
 class RefinePoseRequest(_message.Message):
-    __slots__ = ("object_id", "image", "camera", "initial_pose", "iterations", "return_trace", "request_id", "passes", "polish_iterations", "starts")
+    __slots__ = ("object_id", "image", "camera", "initial_pose", "iterations", "return_trace", "request_id", "passes", "polish_iterations")
     OBJECT_ID_FIELD_NUMBER: _ClassVar[int]
     IMAGE_FIELD_NUMBER: _ClassVar[int]
     CAMERA_FIELD_NUMBER: _ClassVar[int]
@@ -81,7 +81,6 @@ class RefinePoseRequest(_message.Message):
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     PASSES_FIELD_NUMBER: _ClassVar[int]
     POLISH_ITERATIONS_FIELD_NUMBER: _ClassVar[int]
-    STARTS_FIELD_NUMBER: _ClassVar[int]
     object_id: str
     image: Image
     camera: CameraIntrinsics
@@ -91,8 +90,7 @@ class RefinePoseRequest(_message.Message):
     request_id: str
     passes: int
     polish_iterations: int
-    starts: int
-    def __init__(self, object_id: _Optional[str] = ..., image: _Optional[_Union[Image, _Mapping]] = ..., camera: _Optional[_Union[CameraIntrinsics, _Mapping]] = ..., initial_pose: _Optional[_Union[Pose, _Mapping]] = ..., iterations: _Optional[int] = ..., return_trace: _Optional[bool] = ..., request_id: _Optional[str] = ..., passes: _Optional[int] = ..., polish_iterations: _Optional[int] = ..., starts: _Optional[int] = ...) -> None: ...
+    def __init__(self, object_id: _Optional[str] = ..., image: _Optional[_Union[Image, _Mapping]] = ..., camera: _Optional[_Union[CameraIntrinsics, _Mapping]] = ..., initial_pose: _Optional[_Union[Pose, _Mapping]] = ..., iterations: _Optional[int] = ..., return_trace: _Optional[bool] = ..., request_id: _Optional[str] = ..., passes: _Optional[int] = ..., polish_iterations: _Optional[int] = ...) -> None: ...
 
 class RefinePoseResponse(_message.Message):
     __slots__ = ("pose", "trace", "timings", "score", "iterations_run", "request_id", "model", "passes_run", "polish_updates")
@@ -125,7 +123,7 @@ class ObjectPose(_message.Message):
     def __init__(self, object_id: _Optional[str] = ..., initial_pose: _Optional[_Union[Pose, _Mapping]] = ...) -> None: ...
 
 class RefinePosesRequest(_message.Message):
-    __slots__ = ("image", "camera", "objects", "iterations", "return_trace", "request_id", "passes", "polish_iterations", "starts")
+    __slots__ = ("image", "camera", "objects", "iterations", "return_trace", "request_id", "passes", "polish_iterations")
     IMAGE_FIELD_NUMBER: _ClassVar[int]
     CAMERA_FIELD_NUMBER: _ClassVar[int]
     OBJECTS_FIELD_NUMBER: _ClassVar[int]
@@ -134,7 +132,6 @@ class RefinePosesRequest(_message.Message):
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     PASSES_FIELD_NUMBER: _ClassVar[int]
     POLISH_ITERATIONS_FIELD_NUMBER: _ClassVar[int]
-    STARTS_FIELD_NUMBER: _ClassVar[int]
     image: Image
     camera: CameraIntrinsics
     objects: _containers.RepeatedCompositeFieldContainer[ObjectPose]
@@ -143,8 +140,7 @@ class RefinePosesRequest(_message.Message):
     request_id: str
     passes: int
     polish_iterations: int
-    starts: int
-    def __init__(self, image: _Optional[_Union[Image, _Mapping]] = ..., camera: _Optional[_Union[CameraIntrinsics, _Mapping]] = ..., objects: _Optional[_Iterable[_Union[ObjectPose, _Mapping]]] = ..., iterations: _Optional[int] = ..., return_trace: _Optional[bool] = ..., request_id: _Optional[str] = ..., passes: _Optional[int] = ..., polish_iterations: _Optional[int] = ..., starts: _Optional[int] = ...) -> None: ...
+    def __init__(self, image: _Optional[_Union[Image, _Mapping]] = ..., camera: _Optional[_Union[CameraIntrinsics, _Mapping]] = ..., objects: _Optional[_Iterable[_Union[ObjectPose, _Mapping]]] = ..., iterations: _Optional[int] = ..., return_trace: _Optional[bool] = ..., request_id: _Optional[str] = ..., passes: _Optional[int] = ..., polish_iterations: _Optional[int] = ...) -> None: ...
 
 class RefinedObject(_message.Message):
     __slots__ = ("object_id", "pose", "trace", "score", "passes_run", "polish_updates")
@@ -259,7 +255,7 @@ class GetServerInfoRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class ServerInfo(_message.Message):
-    __slots__ = ("model", "model_sha256", "input_size", "default_iterations", "max_iterations", "max_image_pixels", "max_objects_per_request", "version", "default_track_iterations", "default_passes", "max_passes", "default_polish_iterations", "max_polish_iterations", "max_streams", "pose_readout", "default_starts", "max_starts")
+    __slots__ = ("model", "model_sha256", "input_size", "default_iterations", "max_iterations", "max_image_pixels", "max_objects_per_request", "version", "default_track_iterations", "default_passes", "max_passes", "default_polish_iterations", "max_polish_iterations", "max_streams", "pose_readout")
     MODEL_FIELD_NUMBER: _ClassVar[int]
     MODEL_SHA256_FIELD_NUMBER: _ClassVar[int]
     INPUT_SIZE_FIELD_NUMBER: _ClassVar[int]
@@ -275,8 +271,6 @@ class ServerInfo(_message.Message):
     MAX_POLISH_ITERATIONS_FIELD_NUMBER: _ClassVar[int]
     MAX_STREAMS_FIELD_NUMBER: _ClassVar[int]
     POSE_READOUT_FIELD_NUMBER: _ClassVar[int]
-    DEFAULT_STARTS_FIELD_NUMBER: _ClassVar[int]
-    MAX_STARTS_FIELD_NUMBER: _ClassVar[int]
     model: str
     model_sha256: str
     input_size: int
@@ -292,6 +286,4 @@ class ServerInfo(_message.Message):
     max_polish_iterations: int
     max_streams: int
     pose_readout: str
-    default_starts: int
-    max_starts: int
-    def __init__(self, model: _Optional[str] = ..., model_sha256: _Optional[str] = ..., input_size: _Optional[int] = ..., default_iterations: _Optional[int] = ..., max_iterations: _Optional[int] = ..., max_image_pixels: _Optional[int] = ..., max_objects_per_request: _Optional[int] = ..., version: _Optional[str] = ..., default_track_iterations: _Optional[int] = ..., default_passes: _Optional[int] = ..., max_passes: _Optional[int] = ..., default_polish_iterations: _Optional[int] = ..., max_polish_iterations: _Optional[int] = ..., max_streams: _Optional[int] = ..., pose_readout: _Optional[str] = ..., default_starts: _Optional[int] = ..., max_starts: _Optional[int] = ...) -> None: ...
+    def __init__(self, model: _Optional[str] = ..., model_sha256: _Optional[str] = ..., input_size: _Optional[int] = ..., default_iterations: _Optional[int] = ..., max_iterations: _Optional[int] = ..., max_image_pixels: _Optional[int] = ..., max_objects_per_request: _Optional[int] = ..., version: _Optional[str] = ..., default_track_iterations: _Optional[int] = ..., default_passes: _Optional[int] = ..., max_passes: _Optional[int] = ..., default_polish_iterations: _Optional[int] = ..., max_polish_iterations: _Optional[int] = ..., max_streams: _Optional[int] = ..., pose_readout: _Optional[str] = ...) -> None: ...
