@@ -167,6 +167,19 @@ class ShardArrays:
         return self._loaded[1][local]
 
 
+def recall_table(correct: dict[str, np.ndarray], visib_fract: np.ndarray, label_width: int) -> list[str]:
+    """Lines of a recall table for the probes: one row per ``correct`` entry ((n,) bool per
+    variant, in its order), columns all and VISIBILITY_BINS, percent ('-' for an empty bin)."""
+    bins = [("all", 0.0, 1.01)] + list(VISIBILITY_BINS)
+    masks = [(name, (visib_fract >= lo) & (visib_fract < hi)) for name, lo, hi in bins]
+    lines = [f"{'':{label_width}s}" + "".join(f"{name:>14s}" for name, _ in masks),
+             f"{'samples':{label_width}s}" + "".join(f"{int(m.sum()):14d}" for _, m in masks)]
+    for variant, ok in correct.items():
+        lines.append(f"{variant:{label_width}s}"
+                     + "".join(f"{100 * ok[m].mean():14.1f}" if m.any() else f"{'-':>14s}" for _, m in masks))
+    return lines
+
+
 def has_scene_depth(data: dict[str, np.ndarray]) -> bool:
     """Whether the benchmark's shards store the scene depth (VSD needs it), from the first one."""
     with np.load(str(data["_shards"][0])) as shard:

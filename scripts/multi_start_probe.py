@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from model_export.evaluate import VISIBILITY_BINS, OnnxGMFlowPasses, ProceduralObjects, load_benchmark
+from model_export.evaluate import OnnxGMFlowPasses, ProceduralObjects, load_benchmark, recall_table
 from service import metrics
 from service.errors import InvalidArgument
 from service.pipeline import RefineTarget, StageTimes
@@ -94,16 +94,11 @@ def main(argv: list[str] | None = None) -> None:
         correct["consensus pick"][i] = ok[consensus_pick(results, data["points"][i], 0.1 * data["diameter"][i])]
         correct["oracle pick"][i] = any(ok)
     runner.close()
-    bins = [("all", 0.0, 1.01)] + list(VISIBILITY_BINS)
-    masks = [(name, (data["visib_fract"] >= lo) & (data["visib_fract"] < hi)) for name, lo, hi in bins]
     print(f"{args.data}, {n} samples, N = {args.iterations}, {len(starts)} starts (initial, +-{args.angle:g} deg about "
           f"camera x and y), readout {pipeline.pose_readout}; {refused} initial poses off the image (counted wrong), "
           f"{skipped} starts skipped")
     print("ADD(-S)-0.1d recall (%) by visible fraction")
-    print(f"{'':16s}" + "".join(f"{name:>14s}" for name, _ in masks))
-    print(f"{'samples':16s}" + "".join(f"{int(m.sum()):14d}" for _, m in masks))
-    for v in variants:
-        print(f"{v:16s}" + "".join(f"{100 * correct[v][m].mean():14.1f}" for _, m in masks))
+    print("\n".join(recall_table(correct, data["visib_fract"], 16)))
     print(f"all starts per sample (crop, renders, loop, readout, score; {args.threads} threads): "
           f"median {1e3 * np.median(seconds):.0f} ms")
 

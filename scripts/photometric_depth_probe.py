@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from model_export.evaluate import VISIBILITY_BINS, OnnxGMFlow, load_benchmark
+from model_export.evaluate import OnnxGMFlow, load_benchmark, recall_table
 from service import geometry as geo
 from service import metrics
 from service.alignment import RIM_CROP_FRACTION, AlignmentConfig, align_pose, perturbed, usable_pixels
@@ -156,14 +156,9 @@ def main(argv: list[str] | None = None) -> None:
             poses["fit, true depth"] = true_depth
             for v in variants:
                 correct[v][i] = metrics.add_or_adds(poses[v], gt, pts, False) < 0.1 * batch["diameter"][j]
-    bins = [("all", 0.0, 1.01)] + list(VISIBILITY_BINS)
-    masks = [(name, (data["visib_fract"] >= lo) & (data["visib_fract"] < hi)) for name, lo, hi in bins]
     print(f"{args.data}, {n} samples, N = {args.iterations}, alignment {config}, rim {RIM_CROP_FRACTION:.4f} crop")
     print("ADD(-S)-0.1d recall (%) by visible fraction")
-    print(f"{'':26s}" + "".join(f"{name:>14s}" for name, _ in masks))
-    print(f"{'samples':26s}" + "".join(f"{int(m.sum()):14d}" for _, m in masks))
-    for v in variants:
-        print(f"{v:26s}" + "".join(f"{100 * correct[v][m].mean():14.1f}" for _, m in masks))
+    print("\n".join(recall_table(correct, data["visib_fract"], 26)))
     print(f"align_pose per object (this process): median {np.median(align_ms):.1f} ms, "
           f"p90 {np.percentile(align_ms, 90):.1f} ms")
 

@@ -22,7 +22,8 @@ import time
 import numpy as np
 from tqdm import tqdm
 
-from model_export.evaluate import VISIBILITY_BINS, OnnxGMFlow, ShardArrays, auroc, has_scene_depth, load_benchmark
+from model_export.evaluate import (VISIBILITY_BINS, OnnxGMFlow, ShardArrays, auroc, has_scene_depth, load_benchmark,
+                                     recall_table)
 from model_export.synth import SCENE_DEPTH_KEY, decode_scene_depth
 from service import geometry as geo
 from service import metrics
@@ -145,10 +146,7 @@ def main(argv: list[str] | None = None) -> None:
     bins = [("all", 0.0, 1.01)] + list(VISIBILITY_BINS)
     masks = [(name, (data["visib_fract"] >= lo) & (data["visib_fract"] < hi)) for name, lo, hi in bins]
     print(f"{args.data}, {n} samples, N = {args.iterations}: ADD(-S)-0.1d recall (%) by visible fraction")
-    print(f"{'':38s}" + "".join(f"{name:>14s}" for name, _ in masks))
-    print(f"{'samples':38s}" + "".join(f"{int(m.sum()):14d}" for _, m in masks))
-    for v in variants:
-        print(f"{v:38s}" + "".join(f"{100 * correct[v][m].mean():14.1f}" if m.any() else f"{'-':>14s}" for _, m in masks))
+    print("\n".join(recall_table({v: correct[v] for v in variants}, data["visib_fract"], 38)))
     for name, m in masks:
         if m.any():
             print(f"median share of cells with ncc > {VISIBLE_NCC_THRESHOLD}, {name}: {np.median(confirmed_share[m]):.2f}")
