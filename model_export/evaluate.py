@@ -167,6 +167,18 @@ class ShardArrays:
         return self._loaded[1][local]
 
 
+def probe_parser(doc: str) -> argparse.ArgumentParser:
+    """The flags every ``scripts/*_probe.py`` shares (model, benchmark shards, N, first samples
+    only, ORT threads); the description is the first line of ``doc``."""
+    parser = argparse.ArgumentParser(description=doc.splitlines()[0])
+    parser.add_argument("--model", required=True)
+    parser.add_argument("--data", required=True)
+    parser.add_argument("--iterations", type=int, default=4)
+    parser.add_argument("--limit", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=2)
+    return parser
+
+
 def recall_table(correct: dict[str, np.ndarray], visib_fract: np.ndarray, label_width: int) -> list[str]:
     """Lines of a recall table for the probes: one row per ``correct`` entry ((n,) bool per
     variant, in its order), columns all and VISIBILITY_BINS, percent ('-' for an empty bin)."""

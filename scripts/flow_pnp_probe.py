@@ -11,12 +11,11 @@ fit fed back as the pose that induces the next step's query flow:
 
 from __future__ import annotations
 
-import argparse
 
 import numpy as np
 from tqdm import tqdm
 
-from model_export.evaluate import VISIBILITY_BINS, OnnxGMFlow, load_benchmark
+from model_export.evaluate import VISIBILITY_BINS, OnnxGMFlow, load_benchmark, probe_parser
 from service import geometry as geo
 from service import metrics
 from service.readout import flow_pnp_pose
@@ -55,14 +54,9 @@ def run_loop(model, prepared, iterations: int, fit_drives_loop: bool) -> list[li
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--model", required=True)
-    parser.add_argument("--data", required=True)
-    parser.add_argument("--iterations", type=int, default=4)
-    parser.add_argument("--limit", type=int, default=0)
+    parser = probe_parser(__doc__)
     parser.add_argument("--min-inliers", default="0.7,0.8,0.9", help="inlier shares for the 'select' variants")
     parser.add_argument("--loop", action="store_true", help="also run the loop with the fit fed back")
-    parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--batch-size", type=int, default=8)
     args = parser.parse_args(argv)
 

@@ -19,14 +19,13 @@ that are not the benchmark's):
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import cv2
 import numpy as np
 from tqdm import tqdm
 
-from model_export.evaluate import OnnxGMFlowPasses, ProceduralObjects, load_benchmark, recall_table
+from model_export.evaluate import OnnxGMFlowPasses, ProceduralObjects, load_benchmark, probe_parser, recall_table
 from service import metrics
 from service.errors import InvalidArgument
 from service.pipeline import RefineTarget, StageTimes
@@ -51,13 +50,8 @@ def consensus_pick(results, points: np.ndarray, radius: float) -> int:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--model", required=True)
-    parser.add_argument("--data", required=True)
-    parser.add_argument("--limit", type=int, default=0)
-    parser.add_argument("--iterations", type=int, default=4)
+    parser = probe_parser(__doc__)
     parser.add_argument("--angle", type=float, default=20.0, help="the extra starts' turn, degrees")
-    parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args(argv)
 
     data = load_benchmark(args.data, args.limit)

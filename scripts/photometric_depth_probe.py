@@ -23,7 +23,6 @@ seconds.  Settings are chosen on shards the model never trained on, then confirm
 
 from __future__ import annotations
 
-import argparse
 import os
 import time
 from dataclasses import replace
@@ -32,7 +31,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from model_export.evaluate import OnnxGMFlow, load_benchmark, recall_table
+from model_export.evaluate import OnnxGMFlow, load_benchmark, probe_parser, recall_table
 from service import geometry as geo
 from service import metrics
 from service.alignment import RIM_CROP_FRACTION, AlignmentConfig, align_pose, perturbed, usable_pixels
@@ -104,13 +103,8 @@ def nelder_mead(problem: PhotometricAlignment, pose: np.ndarray, evals: int) -> 
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--model", required=True)
-    parser.add_argument("--data", required=True)
-    parser.add_argument("--iterations", type=int, default=4)
-    parser.add_argument("--limit", type=int, default=0)
+    parser = probe_parser(__doc__)
     parser.add_argument("--cache", required=True, help="network outputs (.npz): written if missing, else read")
-    parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--depth-range", type=float, default=0.05, help="depth search: s in exp([-r, r])")
     parser.add_argument("--depth-steps", type=int, default=21)

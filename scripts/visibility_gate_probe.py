@@ -16,14 +16,13 @@ confirmed on synth-v1:
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import numpy as np
 from tqdm import tqdm
 
 from model_export.evaluate import (VISIBILITY_BINS, OnnxGMFlow, ShardArrays, auroc, has_scene_depth, load_benchmark,
-                                     recall_table)
+                                     probe_parser, recall_table)
 from model_export.synth import SCENE_DEPTH_KEY, decode_scene_depth
 from service import geometry as geo
 from service import metrics
@@ -78,14 +77,9 @@ def last_step(model, prepared, iterations: int) -> tuple[list[np.ndarray], np.nd
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--model", required=True)
-    parser.add_argument("--data", required=True)
-    parser.add_argument("--iterations", type=int, default=4)
-    parser.add_argument("--limit", type=int, default=0)
+    parser = probe_parser(__doc__)
     parser.add_argument("--ncc", default="0.3,0.4,0.5,0.6,0.7", help="correlation thresholds to try")
     parser.add_argument("--min-cells", default="6,12,24", help="fewest confirmed cells for a gated fit")
-    parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--batch-size", type=int, default=8)
     args = parser.parse_args(argv)
 
