@@ -24,6 +24,7 @@ import torch
 from model_export.data import ShardDataset, augment_target
 from model_export.losses import sequence_loss
 from model_export.network import VARIANTS, GMFlow, GMFlowConfig, build_model
+from service.config import parse_bool
 
 
 @dataclass
@@ -286,10 +287,9 @@ def main(argv: list[str] | None = None) -> None:
         if name == "extra" or isinstance(value, tuple):
             continue
         flag = "--" + name.replace("_", "-")
-        if isinstance(value, bool):
-            parser.add_argument(flag, type=lambda s: s.lower() in ("1", "true", "yes"), default=value)
-        else:
-            parser.add_argument(flag, type=type(value), default=value)
+        # a misspelt boolean ("--bf16 flase") is refused, not read as false
+        kind = parse_bool if isinstance(value, bool) else type(value)
+        parser.add_argument(flag, type=kind, default=value, help=f"default: {value!r}")
     args = parser.parse_args(argv)
     tc = TrainConfig(**vars(args))
     print(f"training -> {train(tc)}")

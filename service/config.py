@@ -78,7 +78,8 @@ class ServerConfig:
         return [p.strip() for p in self.ort_providers.split(",") if p.strip()]
 
 
-def _parse_bool(s: str) -> bool:
+def parse_bool(s: str) -> bool:
+    """A flag or environment value as a boolean; anything but the usual spellings is refused."""
     if s.lower() in ("1", "true", "yes", "on"):
         return True
     if s.lower() in ("0", "false", "no", "off", ""):
@@ -90,7 +91,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     defaults = ServerConfig()
     for f in fields(ServerConfig):
         default = getattr(defaults, f.name)
-        kind = _parse_bool if isinstance(default, bool) else type(default)
+        kind = parse_bool if isinstance(default, bool) else type(default)
         env = "GMFLOW_" + f.name.upper()
         parser.add_argument("--" + f.name.replace("_", "-"), type=kind, default=None,
                             help=f"(env {env}, default {default!r})")
@@ -101,7 +102,7 @@ def config_from(args: argparse.Namespace | None = None, environ: dict[str, str] 
     cfg = ServerConfig()
     for f in fields(ServerConfig):
         default = getattr(cfg, f.name)
-        kind = _parse_bool if isinstance(default, bool) else type(default)
+        kind = parse_bool if isinstance(default, bool) else type(default)
         env = environ.get("GMFLOW_" + f.name.upper())
         if env is not None:
             setattr(cfg, f.name, kind(env))

@@ -422,3 +422,11 @@ def test_sequence_loss_trains_towards_the_symmetric_copy_nearest_the_initial_pos
     torch.testing.assert_close(chosen, b["pose_gt"], atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(sequence_loss(out, with_symmetry)[0], plain, atol=1e-4, rtol=1e-4)
     assert sequence_loss(out, {**b, "pose_gt": flipped_truth})[0] > plain + 1.0  # without it: a far target
+
+
+def test_training_cli_refuses_a_misspelt_boolean(capsys):
+    from model_export.train import main
+
+    with pytest.raises(SystemExit):
+        main(["--bf16", "flase", "--steps", "0"])
+    assert "--bf16: not a boolean: 'flase'" in capsys.readouterr().err
