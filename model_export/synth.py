@@ -301,14 +301,18 @@ def generate_shards(out_dir: Path, cfg: SynthConfig, seed: int, num_samples: int
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description="Render synthetic GMFlow training/benchmark shards.")
-    parser.add_argument("--out", type=Path, required=True)
-    parser.add_argument("--split", choices=sorted(SPLITS), default="train")
-    parser.add_argument("--num-samples", type=int, default=20000)
-    parser.add_argument("--shard-size", type=int, default=250)
-    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--out", type=Path, required=True, help="folder the shard_*.npz files are written to")
+    parser.add_argument("--split", choices=sorted(SPLITS), default="train",
+                        help="train: training shapes, occluders in 60 %% of scenes; train-occluded: occluders in "
+                             "every scene; train-fine: initial poses as far off as after one pass; synth-v1: the "
+                             "benchmark (held-out shapes, full images and scene depth). Default: train")
+    parser.add_argument("--num-samples", type=int, default=20000, help="default: 20000")
+    parser.add_argument("--shard-size", type=int, default=250, help="samples per shard file (default: 250)")
+    parser.add_argument("--workers", type=int, default=2, help="spawned render processes (default: 2)")
     parser.add_argument("--seed", type=int, default=None,
                         help="default: " + ", ".join(f"{seed} for {name}" for name, (_, seed, _) in SPLITS.items()))
-    parser.add_argument("--crop-size", type=int, default=128)
+    parser.add_argument("--crop-size", type=int, default=128,
+                        help="crop side in pixels; must match the model's input size (default: 128)")
     args = parser.parse_args(argv)
     build, default_seed, full = SPLITS[args.split]
     cfg = replace(build(), crop_size=args.crop_size)
