@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from model_export.evaluate import VISIBILITY_BINS
+from model_export.evaluate import visibility_masks
 from model_export.sweeps import markdown_table
 
 
@@ -58,8 +58,7 @@ def paired_rows(a: dict[str, np.ndarray], b: dict[str, np.ndarray], iterations: 
             raise ValueError(f"{name} has no N={iterations} column (evaluated up to N={e['add'].shape[1] - 1})")
     ok_a = a["add"][:, iterations] < threshold * a["diameter"]
     ok_b = b["add"][:, iterations] < threshold * b["diameter"]
-    subsets = [("all", np.ones(len(ok_a), bool))]
-    subsets += [(name, (a["visib"] >= lo) & (a["visib"] < hi)) for name, lo, hi in VISIBILITY_BINS]
+    subsets = visibility_masks(a["visib"]).items()
     rows = []
     for name, sel in subsets:
         only_a, only_b = int(np.sum(ok_a[sel] & ~ok_b[sel])), int(np.sum(~ok_a[sel] & ok_b[sel]))

@@ -179,11 +179,17 @@ def probe_parser(doc: str) -> argparse.ArgumentParser:
     return parser
 
 
+def visibility_masks(visib_fract: np.ndarray) -> dict[str, np.ndarray]:
+    """"all" and then one (n,) bool mask per VISIBILITY_BINS entry, in that order."""
+    masks = {"all": np.ones(len(visib_fract), bool)}
+    masks.update({name: (visib_fract >= lo) & (visib_fract < hi) for name, lo, hi in VISIBILITY_BINS})
+    return masks
+
+
 def recall_table(correct: dict[str, np.ndarray], visib_fract: np.ndarray, label_width: int) -> list[str]:
     """Lines of a recall table for the probes: one row per ``correct`` entry ((n,) bool per
     variant, in its order), columns all and VISIBILITY_BINS, percent ('-' for an empty bin)."""
-    bins = [("all", 0.0, 1.01)] + list(VISIBILITY_BINS)
-    masks = [(name, (visib_fract >= lo) & (visib_fract < hi)) for name, lo, hi in bins]
+    masks = list(visibility_masks(visib_fract).items())
     lines = [f"{'':{label_width}s}" + "".join(f"{name:>14s}" for name, _ in masks),
              f"{'samples':{label_width}s}" + "".join(f"{int(m.sum()):14d}" for _, m in masks)]
     for variant, ok in correct.items():
@@ -538,8 +544,7 @@ def auroc(scores: np.ndarray, positive: np.ndarray) -> float:
 
 def summarize(err: SampleErrors, cfg: EvalConfig) -> dict:
     columns = cfg.columns()
-    bins = {"all": np.ones(len(err.diameter), bool)}
-    bins.update({name: (err.visib >= lo) & (err.visib < hi) for name, lo, hi in VISIBILITY_BINS})
+    bins = visibility_masks(err.visib)
     table: dict[str, dict] = {}
     for thr in (0.05, 0.1):
         for bin_name, sel in bins.items():

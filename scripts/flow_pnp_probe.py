@@ -11,11 +11,10 @@ fit fed back as the pose that induces the next step's query flow:
 
 from __future__ import annotations
 
-
 import numpy as np
 from tqdm import tqdm
 
-from model_export.evaluate import VISIBILITY_BINS, OnnxGMFlow, load_benchmark, probe_parser
+from model_export.evaluate import OnnxGMFlow, load_benchmark, probe_parser, visibility_masks
 from service import geometry as geo
 from service import metrics
 from service.readout import flow_pnp_pose
@@ -87,15 +86,13 @@ def main(argv: list[str] | None = None) -> None:
                     row["fit drives loop"] = score(looped[k][j][1])
                 for v in variants:
                     add[v][i, k] = row[v]
-    bins = [("all", 0.0, 1.01)] + list(VISIBILITY_BINS)
+    masks = visibility_masks(data["visib_fract"]).items()
     correct = {v: add[v] < 0.1 * data["diameter"][:, None] for v in variants}
     for k in range(args.iterations):
         for v in variants:
-            cols = [f"{name} {100 * correct[v][(data['visib_fract'] >= lo) & (data['visib_fract'] < hi), k].mean():5.1f}"
-                    for name, lo, hi in bins]
+            cols = [f"{name} {100 * correct[v][sel, k].mean():5.1f}" for name, sel in masks]
             print(f"N={k + 1} {v:22s} " + "  ".join(cols))
-    for name, lo, hi in bins:
-        sel = (data["visib_fract"] >= lo) & (data["visib_fract"] < hi)
+    for name, sel in masks:
         print(f"median inlier share at N={args.iterations}, {name}: {np.median(inlier_share[sel, -1]):.2f}")
 
 

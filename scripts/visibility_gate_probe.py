@@ -21,8 +21,8 @@ import time
 import numpy as np
 from tqdm import tqdm
 
-from model_export.evaluate import (VISIBILITY_BINS, OnnxGMFlow, ShardArrays, auroc, has_scene_depth, load_benchmark,
-                                     probe_parser, recall_table)
+from model_export.evaluate import (OnnxGMFlow, ShardArrays, auroc, has_scene_depth, load_benchmark, probe_parser,
+                                     recall_table, visibility_masks)
 from model_export.synth import SCENE_DEPTH_KEY, decode_scene_depth
 from service import geometry as geo
 from service import metrics
@@ -137,8 +137,7 @@ def main(argv: list[str] | None = None) -> None:
             for v in variants + ["shipped gate"]:
                 correct.setdefault(v, np.zeros(n, dtype=bool))[i] = (
                     metrics.add_or_adds(poses[v], gt, pts, False) < 0.1 * batch["diameter"][j])
-    bins = [("all", 0.0, 1.01)] + list(VISIBILITY_BINS)
-    masks = [(name, (data["visib_fract"] >= lo) & (data["visib_fract"] < hi)) for name, lo, hi in bins]
+    masks = visibility_masks(data["visib_fract"]).items()
     print(f"{args.data}, {n} samples, N = {args.iterations}: ADD(-S)-0.1d recall (%) by visible fraction")
     print("\n".join(recall_table({v: correct[v] for v in variants}, data["visib_fract"], 38)))
     for name, m in masks:
