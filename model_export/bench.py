@@ -47,6 +47,7 @@ from typing import Callable
 import numpy as np
 
 from service import geometry as geo
+from service.readout import READOUTS
 
 MAX_IMAGE_PIXELS = 4096 * 4096
 
@@ -317,7 +318,8 @@ ROW_LABELS = {"decode": "decode PNG (shared)", "decode_jpeg": "decode JPEG q95 (
 
 def format_report(result: dict) -> str:
     lines = [f"Pipeline benchmark: {result['model']} ({result['input_size']}x{result['input_size']} crop), batch 1, "
-             f"{result['threads']} threads, {result['cpu']} ({result['cpu_count']} CPUs), {result['repeats']} runs per row",
+             f"{result['threads']} threads, {result['cpu']} ({result['cpu_count']} CPUs), {result['repeats']} runs per row, "
+             f"pose readout {result.get('pose_readout', 'head')}",
              "",
              f"  {'stage':36s} {'onnxruntime ms':>20s} {'pytorch eager ms':>20s} {'eager / ORT':>12s}",
              f"  {'':36s} {'median':>10s}{'p90':>10s} {'median':>10s}{'p90':>10s}"]
@@ -328,6 +330,12 @@ def format_report(result: dict) -> str:
                                            .replace("_polish", ", polish "))
         eager = f"{pt_row['median_ms']:10.2f}{pt_row['p90_ms']:10.2f}" if pt_row else f"{'-':>10s}{'-':>10s}"
         lines.append(f"  {label:36s} {ort_row['median_ms']:10.2f}{ort_row['p90_ms']:10.2f} {eager} {ratio}")
+    if result.get("readouts"):
+        first = next(iter(result["readouts"].values()))["median_ms"]
+        lines += ["", f"End-to-end N={result['readout_iterations']} by pose readout (onnxruntime, calls alternated):",
+                  f"  {'readout':36s} {'median':>10s}{'p90':>10s} {'/ first':>9s}"]
+        for name, row in result["readouts"].items():
+            lines.append(f"  {name:36s} {row['median_ms']:10.2f}{row['p90_ms']:10.2f} {row['median_ms'] / first:8.2f}x")
     peak = result["matmul_peak_gflops"]
     lines += ["", f"Compute ({result['flops_method']}):",
               f"  {'graph':10s} {'GFLOP':>8s} {'ORT GFLOP/s':>12s} {'% peak':>7s} {'eager GFLOP/s':>14s} {'% peak':>7s}"]
@@ -374,6 +382,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--polish", type=int, nargs="*", default=[2],
                    help="classical polish iterations of the extra end-to-end rows: after one pass and after the "
                         "most --passes (service path only)")
+    p.add_argument("--pose-readout", default="", choices=("",) + READOUTS, metavar="READOUT",
+                   help="readout of the service path's rows (default: the model manifest's; the eager twin always "
+                        "reports the pose head's pose)")
+    p.add_argument("--readouts", nargs="*", default=[], choices=READOUTS, metavar="READOUT",
+                   help="also time the service path end to end at the first --iterations with each of these "
+                        "readouts, calls alternated between them")
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--seed", type=int, default=0, help="scene seed")
@@ -409,7 +423,7 @@ def run(args: argparse.Namespace) -> int:
     model = OnnxRefinerModel(args.model, intra_op_threads=args.threads)
     catalog = ObjectCatalog(args.objects)
     renderers = RendererPool(model.spec.input_size, model.spec.input_size)
-    pipeline = RefinementPipeline(model, catalog, renderers)
+    pipeline = RefinementPipeline(model, catalog, renderers, pose_readout=args.pose_readout or None)
     torch_side = TorchRefiner(checkpoint, pipeline)
     warnings = []
     from model_export.network import GMFlowConfig  # noqa: PLC0415
@@ -440,6 +454,15 @@ def run(args: argparse.Namespace) -> int:
             key = f"end_to_end_N{args.iterations[0]}" + (f"_passes{p}" if p > 1 else "") + f"_polish{k}"
             stages[key] = {runtime: summarize(s) for runtime, s in samples.items()}
 
+    readouts = {}
+    if args.readouts:
+        by_readout = {name: end_to_end_functions(RefinementPipeline(model, catalog, renderers, pose_readout=name), None,
+                                                 case, args.iterations[0])["onnxruntime"] for name in args.readouts}
+        readouts = {name: summarize(s) for name, s in time_alternating(by_readout, args.repeats, args.warmup).items()}
+    if pipeline.pose_readout != "head":
+        warnings.append(f"the service path reads out {pipeline.pose_readout}; the eager twin reports the pose head's "
+                        "pose (no fit, no alignment), so eager / ORT understates what ORT gains on the same work")
+
     fns = stage_functions(pipeline, torch_side, case)
     compute = {}
     for graph in ("encode", "step"):
@@ -455,7 +478,8 @@ def run(args: argparse.Namespace) -> int:
         "model": model.spec.name, "model_dir": str(args.model), "checkpoint": str(checkpoint),
         "input_size": model.spec.input_size, "batch": 1, "threads": args.threads, "repeats": args.repeats,
         "cpu": _cpu_name(), "cpu_count": os.cpu_count(), "object_id": case.target.object_id,
-        "stages": stages, "compute": compute, "matmul_peak_gflops": round(peak, 2),
+        "pose_readout": pipeline.pose_readout, "stages": stages, "readouts": readouts,
+        "readout_iterations": args.iterations[0], "compute": compute, "matmul_peak_gflops": round(peak, 2),
         "flops_method": "torch.utils.flop_counter.FlopCounterMode on the PyTorch modules: convolutions and matrix "
                         "products, 2 FLOPs per multiply-add; element-wise, pooling and grid_sample not counted",
         "matmul_gflops": {k: round(v, 2) for k, v in matmul.items()},

@@ -72,7 +72,7 @@ def network_outputs(args, data) -> dict[str, np.ndarray]:
 def mean_correlation(problem: PhotometricAlignment, pose: np.ndarray) -> float:
     """The mean per-cell NCC of ``problem``'s pixels at ``pose`` (1 - cost / 2 per cell)."""
     _, cost, _ = problem.evaluate(pose)
-    return 1.0 - cost / (2.0 * problem.px.cell_sum.shape[0])
+    return 1.0 - cost / (2.0 * problem.px.cells)
 
 
 def depth_search(problem: PhotometricAlignment, pose: np.ndarray, scales: np.ndarray) -> np.ndarray:

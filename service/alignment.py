@@ -27,12 +27,12 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy import sparse
 
 from service import geometry as geo
 
-_REMAP_COLUMNS = 128  # cv2.remap wants maps under 32767 rows: sample M pixels as (M/128, 128)
+_REMAP_COLUMNS = 128  # remap maps are (M/128, 128, 2)
 RIM_CROP_FRACTION = 1.0 / 64  # rim pixels dropped: 4 px at 256², 2 px at 128²
+FLAT_CELL_NORM = 1e-3  # a cell's centred target colours (0-255) with less norm carry no gradient
 
 
 @dataclass(frozen=True)
@@ -48,22 +48,29 @@ class AlignmentConfig:
 
 @dataclass
 class _Pixels:
-    """The rendered pixels an alignment uses, fixed per request."""
+    """The rendered pixels an alignment uses, fixed per request, grouped by cell (a cell's
+    pixels are consecutive, so per-cell sums are one ``np.add.reduceat``)."""
 
     points: np.ndarray  # (M, 3) object frame
-    cell: np.ndarray  # (M,) index into the compact list of used cells
-    cell_sum: sparse.csr_matrix  # (cells, M): sums over each cell's pixels
-    inv_count: np.ndarray  # (cells,)
+    starts: np.ndarray  # (cells,) each used cell's first pixel
+    count: np.ndarray  # (cells,) pixels per used cell
     render_hat: np.ndarray  # (M, 3) rendered colours, zero-mean and unit-norm per cell
 
+    @property
+    def cells(self) -> int:
+        return len(self.count)
 
-def _sample(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """(M, C) bilinear samples of ``image`` (H, W, C float32) at ``uv`` (M, 2) crop pixels."""
-    n = len(uv)
-    pad = (-n) % _REMAP_COLUMNS
-    as_map = lambda v: np.concatenate([v.astype(np.float32), np.zeros(pad, np.float32)]).reshape(-1, _REMAP_COLUMNS)
-    out = cv2.remap(image, as_map(uv[:, 0]), as_map(uv[:, 1]), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return out.reshape(n + pad, -1)[:n].astype(np.float64)
+    def cell_sums(self, values: np.ndarray) -> np.ndarray:
+        """(M, ...) per pixel -> (cells, ...) summed over each cell's pixels."""
+        return np.add.reduceat(values, self.starts, axis=0)
+
+    def per_pixel(self, per_cell: np.ndarray) -> np.ndarray:
+        """(cells, ...) -> (M, ...): each cell's value at each of its pixels."""
+        return np.repeat(per_cell, self.count, axis=0)
+
+    def centred(self, values: np.ndarray) -> np.ndarray:
+        """(M, k) minus each cell's mean."""
+        return values - self.per_pixel(self.cell_sums(values) / self.count[:, None])
 
 
 def usable_pixels(projector: geo.CoarseFlowProjector, mask: np.ndarray, render_rgb: np.ndarray,
@@ -83,15 +90,15 @@ def usable_pixels(projector: geo.CoarseFlowProjector, mask: np.ndarray, render_r
     if len(idx) == 0:
         return None
     idx = idx[:: max(1, int(np.ceil(len(idx) / max_pixels)))]
-    used, cell = np.unique(projector.cell[idx], return_inverse=True)
-    m = len(idx)
-    cell_sum = sparse.csr_matrix((np.ones(m), (cell, np.arange(m))), shape=(len(used), m))
-    count = np.asarray(cell_sum.sum(axis=1)).ravel()
-    inv_count = 1.0 / count
-    rendered = render_rgb[rows[idx], cols[idx]].astype(np.float64)
-    centred = rendered - (cell_sum @ rendered * inv_count[:, None])[cell]
-    norm = np.sqrt(cell_sum @ (centred * centred).sum(axis=1))[cell] + 1e-6
-    return _Pixels(projector.points[idx], cell, cell_sum, inv_count, centred / norm[:, None])
+    idx = idx[np.argsort(projector.cell[idx], kind="stable")]  # group by cell
+    cell = projector.cell[idx]
+    starts = np.flatnonzero(np.r_[True, cell[1:] != cell[:-1]])
+    count = np.diff(np.r_[starts, len(idx)])
+    pixels = _Pixels(projector.points[idx].astype(np.float64), starts, count, np.empty((len(idx), 3)))
+    centred = pixels.centred(render_rgb[rows[idx], cols[idx]].astype(np.float64))
+    norm = np.sqrt(pixels.cell_sums(centred * centred).sum(axis=1)) + 1e-6
+    pixels.render_hat = centred / pixels.per_pixel(norm)[:, None]
+    return pixels
 
 
 def perturbed(pose: np.ndarray, x: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -106,7 +113,9 @@ def perturbed(pose: np.ndarray, x: np.ndarray, K: np.ndarray) -> np.ndarray:
 
 
 class PhotometricAlignment:
-    """One object's alignment problem: its usable pixels and the target's colours and gradients."""
+    """One object's alignment problem: its usable pixels and the target's colours and gradients.
+    Per pose the cost is one remap and a few array passes over the M pixels: the solver is
+    numpy-bound at these sizes, so the code keeps the number of array operations low."""
 
     def __init__(self, pixels: _Pixels, K_crop: np.ndarray, target_crop: np.ndarray) -> None:
         self.px = pixels
@@ -115,49 +124,101 @@ class PhotometricAlignment:
         gx = cv2.Sobel(target, cv2.CV_32F, 1, 0, ksize=3) / 8.0  # d/du, per channel
         gy = cv2.Sobel(target, cv2.CV_32F, 0, 1, ksize=3) / 8.0
         self.stack = np.concatenate([target, gx, gy], axis=-1)  # (S, S, 9): one remap per pose
+        m = len(pixels.points)
+        self._points_h = np.concatenate([pixels.points, np.ones((m, 1))], axis=1)  # (M, 4)
+        # cv2.remap wants maps under 32767 rows: the M sample positions as (M/128, 128, 2)
+        self._map = np.zeros((m + (-m) % _REMAP_COLUMNS, 2), np.float32)
 
-    def _per_cell_mean(self, values: np.ndarray) -> np.ndarray:
-        """The per-cell mean of ``values`` (M, ...), broadcast back to (M, ...)."""
-        flat = values.reshape(len(values), -1)
-        return ((self.px.cell_sum @ flat) * self.px.inv_count[:, None])[self.px.cell].reshape(values.shape)
+    def _sample(self, uv: np.ndarray) -> np.ndarray:
+        """(M, 9) bilinear samples of the target's colours and gradients at ``uv`` (M, 2) crop px."""
+        m = len(uv)
+        self._map[:m] = uv
+        out = cv2.remap(self.stack, self._map.reshape(-1, _REMAP_COLUMNS, 2), None, cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_REPLICATE)
+        return out.reshape(-1, 9)[:m].astype(np.float64)
 
     def evaluate(self, pose: np.ndarray):
         """Residual (M, 3), its cost, and what the Jacobian needs, at ``pose``."""
-        cam = self.px.points @ pose[:3, :3].T + pose[:3, 3]  # (M, 3) camera frame
-        uvw = cam @ self.K.T
-        uv = uvw[:, :2] / uvw[:, 2:3]
-        sampled = _sample(self.stack, uv)  # (M, 9)
-        seen = sampled[:, :3] - self._per_cell_mean(sampled[:, :3])
-        norm = np.sqrt(self.px.cell_sum @ (seen * seen).sum(axis=1))[self.px.cell] + 1e-6
-        seen_hat = seen / norm[:, None]
+        uvw = self._points_h @ (self.K @ pose[:3]).T  # (M, 3) homogeneous crop pixels
+        sampled = self._sample(uvw[:, :2] / uvw[:, 2:3])  # (M, 9)
+        seen = self.px.centred(sampled[:, :3])
+        cell_norm = np.sqrt(self.px.cell_sums(seen * seen).sum(axis=1)) + 1e-6  # (cells,)
+        seen_hat = seen / self.px.per_pixel(cell_norm)[:, None]
         residual = seen_hat - self.px.render_hat
         # every cell's unit-norm residual sums to 2 - 2 NCC over its pixels: cells weigh the same
-        cost = float((residual * residual).sum())
-        return residual, cost, (cam, sampled, norm, seen_hat)
+        cost = float(np.vdot(residual, residual))
+        # A flat cell (one pixel, or target colours that do not vary) has a constant cost, so no
+        # gradient; its 1 / |b| would only amplify rounding (and cancel badly in normal_equations).
+        inv_norm = np.where(cell_norm > FLAT_CELL_NORM, 1.0 / cell_norm, 0.0)  # (cells,)
+        return residual, cost, (sampled, seen_hat, inv_norm)
+
+    def _pixel_derivatives(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(M, 6) d u / d x and d v / d x of every pixel's crop position at x = 0."""
+        t = pose[:3, 3]
+        arm = self.px.points @ pose[:3, :3].T  # (M, 3) the point relative to the object's origin, camera frame
+        x, y, z = (arm + t).T  # camera frame
+        fx, fy = self.K[0, 0], self.K[1, 1]
+        inv_z = 1.0 / z
+        # d u / d cam = fx (1/z, 0, -x/z^2), d v / d cam = fy (0, 1/z, -y/z^2); a rotation w moves
+        # cam by w x arm, so d u / d w = arm x (d u / d cam); a shift of the origin's image by one px
+        # moves cam by (t_z / f) along x or y; log depth scales t
+        au, av = fx * inv_z, fy * inv_z
+        bu, bv = -au * x * inv_z, -av * y * inv_z
+        du = np.empty((len(z), 6))
+        dv = np.empty((len(z), 6))
+        du[:, 0], du[:, 1], du[:, 2] = arm[:, 1] * bu, arm[:, 2] * au - arm[:, 0] * bu, -arm[:, 1] * au
+        dv[:, 0], dv[:, 1], dv[:, 2] = arm[:, 1] * bv - arm[:, 2] * av, -arm[:, 0] * bv, arm[:, 0] * av
+        du[:, 3], du[:, 4], du[:, 5] = au * t[2] / fx, 0.0, au * t[0] + bu * t[2]
+        dv[:, 3], dv[:, 4], dv[:, 5] = 0.0, av * t[2] / fy, av * t[1] + bv * t[2]
+        return du, dv
 
     def jacobian(self, pose: np.ndarray, cache) -> np.ndarray:
-        """(3M, 6) d residual / d x at x = 0 (``perturbed``'s parameters), rows pixel-major."""
-        cam, sampled, norm, seen_hat = cache
-        t = pose[:3, 3]
-        arm = cam - t  # (M, 3) the point relative to the object's origin, camera frame
-        z = cam[:, 2]
-        # d u / d cam and d v / d cam of the pinhole projection, (M, 3) each
-        du_dcam = np.stack([self.K[0, 0] / z, np.zeros_like(z), -self.K[0, 0] * cam[:, 0] / z ** 2], axis=-1)
-        dv_dcam = np.stack([np.zeros_like(z), self.K[1, 1] / z, -self.K[1, 1] * cam[:, 1] / z ** 2], axis=-1)
-
-        def d_pixel(g: np.ndarray) -> np.ndarray:
-            # d cam = w x arm (rotation), (t_z / f, 0, 0) / (0, t_z / f, 0) per px of shift, t per log depth
-            return np.concatenate([np.cross(arm, g), (g[:, 0] * t[2] / self.K[0, 0])[:, None],
-                                   (g[:, 1] * t[2] / self.K[1, 1])[:, None], (g @ t)[:, None]], axis=-1)
-
-        du, dv = d_pixel(du_dcam), d_pixel(dv_dcam)  # (M, 6)
+        """(3M, 6) d residual / d x at x = 0 (``perturbed``'s parameters), rows pixel-major.
+        The solver does not build it (``normal_equations``); the tests check one against the other."""
+        sampled, seen_hat, inv_norm = cache
+        du, dv = self._pixel_derivatives(pose)  # (M, 6)
         grad_u, grad_v = sampled[:, 3:6], sampled[:, 6:9]  # (M, 3) target colour gradients
         d_seen = grad_u[:, :, None] * du[:, None, :] + grad_v[:, :, None] * dv[:, None, :]  # (M, 3, 6)
-        d_seen = d_seen - self._per_cell_mean(d_seen)
+        d_seen = self.px.centred(d_seen.reshape(len(du), -1)).reshape(d_seen.shape)
         # d(b / |b|) = (I - b_hat b_hat^T) db / |b|, per cell over its pixels and channels
-        along = (self.px.cell_sum @ np.einsum("mc,mck->mk", seen_hat, d_seen))[self.px.cell]  # (M, 6)
-        J = (d_seen - seen_hat[:, :, None] * along[:, None, :]) / norm[:, None, None]
+        along = self.px.per_pixel(self.px.cell_sums(np.einsum("mc,mck->mk", seen_hat, d_seen)))  # (M, 6)
+        J = (d_seen - seen_hat[:, :, None] * along[:, None, :]) * self.px.per_pixel(inv_norm)[:, None, None]
         return J.reshape(-1, 6)
+
+    def normal_equations(self, pose: np.ndarray, cache, residual: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(J^T J (6, 6), J^T r (6,)) of ``jacobian`` without building J (3M x 6).  Per cell c,
+        with D (3 n_c x 6) the raw colour derivatives (grad_u du^T + grad_v dv^T per pixel and
+        channel), P the per-channel centring, b_hat the centred target colours over their norm |b|
+        (s = b_hat^T b_hat: 1 up to the norm's epsilon) and a = D^T b_hat:
+        J_c = (P D - b_hat a^T) / |b|, so J_c^T J_c = (D^T P D + (s - 2) a a^T) / |b|^2, with
+        D^T P D = D^T D - sum over channels of S S^T / n_c (S: the channel's sum of D over the
+        cell), and J_c^T r_c = (D^T r_c - a b_hat^T r_c) / |b| (r is centred)."""
+        sampled, seen_hat, inv_norm = cache
+        px = self.px
+        du, dv = self._pixel_derivatives(pose)  # (M, 6)
+        grad_u, grad_v = sampled[:, 3:6], sampled[:, 6:9]  # (M, 3)
+        cell_weight = inv_norm * inv_norm  # (cells,) 1 / |b|^2
+        w = px.per_pixel(cell_weight)  # (M,)
+        # D^T D summed over pixels and channels, from the per-pixel 2x2 gradient products
+        uu = np.einsum("mc,mc->m", grad_u, grad_u) * w
+        uv = np.einsum("mc,mc->m", grad_u, grad_v) * w
+        vv = np.einsum("mc,mc->m", grad_v, grad_v) * w
+        cross = (du * uv[:, None]).T @ dv
+        H = (du * uu[:, None]).T @ du + cross + cross.T + (dv * vv[:, None]).T @ dv
+        # per cell and channel S = sum of grad du^T + grad dv^T: (cells, 3, 6) -> (3 cells, 6)
+        d_sum = px.cell_sums(grad_u[:, :, None] * du[:, None, :] + grad_v[:, :, None] * dv[:, None, :])
+        d_sum = d_sum.reshape(-1, 6)
+        H -= (d_sum * np.repeat(cell_weight / px.count, 3)[:, None]).T @ d_sum
+        # a = D^T b_hat per cell, and s
+        a = px.cell_sums(np.einsum("mc,mc->m", seen_hat, grad_u)[:, None] * du
+                         + np.einsum("mc,mc->m", seen_hat, grad_v)[:, None] * dv)  # (cells, 6)
+        s = px.cell_sums(np.einsum("mc,mc->m", seen_hat, seen_hat))  # (cells,)
+        H += (a * ((s - 2.0) * cell_weight)[:, None]).T @ a
+        pixel_inv_norm = px.per_pixel(inv_norm)
+        g = (np.einsum("mc,mc->m", residual, grad_u) * pixel_inv_norm) @ du
+        g += (np.einsum("mc,mc->m", residual, grad_v) * pixel_inv_norm) @ dv
+        g -= (px.cell_sums(np.einsum("mc,mc->m", seen_hat, residual)) * inv_norm) @ a
+        return H, g
 
     def solve(self, pose: np.ndarray, iterations: int) -> tuple[np.ndarray, float, float]:
         """(aligned pose, cost before, cost after): Levenberg-Marquardt from ``pose``."""
@@ -165,9 +226,7 @@ class PhotometricAlignment:
         start_cost = cost
         damping = 1e-3
         for _ in range(iterations):
-            J = self.jacobian(pose, cache)
-            H = J.T @ J
-            g = J.T @ residual.reshape(-1)
+            H, g = self.normal_equations(pose, cache, residual)
             for _ in range(4):  # raise the damping until a step lowers the cost
                 step = -np.linalg.solve(H + damping * np.diag(np.diag(H) + 1e-9), g)
                 candidate = perturbed(pose, step, self.K)

@@ -78,6 +78,21 @@ def test_the_jacobian_points_where_the_cost_falls(demo_catalog, renderer):
     assert a @ n / (np.linalg.norm(a) * np.linalg.norm(n)) > 0.9, (a, n)
 
 
+def test_the_normal_equations_equal_those_of_the_explicit_jacobian(demo_catalog, renderer):
+    """The solver's J^T J and J^T r, formed per cell without J, against J itself; with an
+    occluder, so that some cells are flat or hold a single pixel."""
+    _, K, source, target, projector, _, start = aligned_case(demo_catalog, renderer, 2)
+    occluded = target.copy()
+    occluded[:, int(0.6 * SIZE):] = 255  # a flat white occluder: cells with no colour variation
+    problem = PhotometricAlignment(usable_pixels(projector, source.mask, source.rgb, None, 3000), K, occluded)
+    residual, _, cache = problem.evaluate(start)
+    J = problem.jacobian(start, cache)
+    H, g = problem.normal_equations(start, cache, residual)
+    np.testing.assert_allclose(H, J.T @ J, rtol=1e-9, atol=1e-9 * np.abs(J.T @ J).max())
+    np.testing.assert_allclose(g, J.T @ residual.reshape(-1), rtol=1e-9, atol=1e-9 * np.abs(J.T @ residual.reshape(-1)).max())
+    assert (cache[2] == 0).any()  # the flat cells carry no gradient
+
+
 def test_an_occluder_does_not_pull_the_fit_to_the_confirmed_cells(demo_catalog, renderer):
     """Noise pasted over the right 40 % of the target: the cells it hides are not confirmed, so
     the alignment on the rest still finds the pose."""

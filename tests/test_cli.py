@@ -148,7 +148,8 @@ def test_bench_pipeline_reports_every_stage_for_both_runtimes(tmp_path: Path) ->
     a smoke run (2 repeats): what it measures is checked, not how fast."""
     out = tmp_path / "bench.json"
     result = gmflow("bench", "pipeline", "--repeats", "2", "--warmup", "1", "--iterations", "1", "2",
-                    "--passes", "2", "--polish", "1", "--json", str(out), timeout_s=300)
+                    "--passes", "2", "--polish", "1", "--readouts", "head", "flow_pnp_visible_aligned",
+                    "--json", str(out), timeout_s=300)
     assert result.returncode == 0, f"{result.stdout}\n{result.stderr[-3000:]}"
     report = json.loads(out.read_text())
     stages = report["stages"]
@@ -170,3 +171,7 @@ def test_bench_pipeline_reports_every_stage_for_both_runtimes(tmp_path: Path) ->
     for key in ("end_to_end_N1_polish1", "end_to_end_N1_passes2_polish1"):  # the polish after 1 and 2 passes
         assert set(stages[key]) == {"onnxruntime"} and stages[key]["onnxruntime"]["runs"] == 2
     assert "end-to-end N=1, passes 2, polish 1" in result.stdout
+    # the readouts' end-to-end rows, at the first --iterations
+    assert list(report["readouts"]) == ["head", "flow_pnp_visible_aligned"] and report["readout_iterations"] == 1
+    assert all(row["runs"] == 2 and row["median_ms"] > 0 for row in report["readouts"].values())
+    assert "End-to-end N=1 by pose readout" in result.stdout and "flow_pnp_visible_aligned" in result.stdout
