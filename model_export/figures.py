@@ -226,7 +226,8 @@ def figure_rows(model, data: dict[str, np.ndarray], picks: dict[str, int], itera
     from model_export.shapes import make_shape  # noqa: PLC0415
     from service.pipeline import RefinementPipeline, RefineTarget, prepare_rendered  # noqa: PLC0415
 
-    pipeline = RefinementPipeline(model, catalog=None, renderers=None)
+    # the figure shows the network's own loop, so the pose head's readout whatever the manifest names
+    pipeline = RefinementPipeline(model, catalog=None, renderers=None, pose_readout="head")
     stride = model.spec.flow_stride
     rows = []
     for kind, i in picks.items():

@@ -49,6 +49,7 @@ import numpy as np
 
 from model_export.evaluate import VISIBILITY_BINS, EvalConfig, SampleErrors, run, summarize
 from model_export.synth import FULL_IMAGE_KEYS, SHARD_KEYS, SynthConfig, generate_shards, synth_v1_config
+from service.readout import READOUTS
 
 MAIN_LABEL = "GMFlow"  # the --model folder's label in tables and plots
 SET_SHARD_SIZE = 50  # small shards: a pool grows in small steps and a shard's images stay ~50 MB
@@ -81,6 +82,7 @@ class MethodSpec:
     backend: str = "onnx"  # gmflow: onnx | torch
     limit: int = 0  # at most this many samples of each set (0 = all)
     variant: str = ""  # full | no_gmc | no_shape_constraint | no_gmc_no_shape_constraint | baseline
+    pose_readout: str = ""  # gmflow: service.readout name ("" = the model manifest's)
 
     @property
     def slug(self) -> str:
@@ -96,17 +98,19 @@ def model_variant(model_dir: str | Path) -> str:
 
 
 def parse_methods(methods: str, model: str, extra_models: Sequence[str], backend: str = "onnx",
-                  classical_samples: int = 0, limit: int = 0) -> tuple[list[MethodSpec], list[dict]]:
+                  classical_samples: int = 0, limit: int = 0,
+                  pose_readout: str = "") -> tuple[list[MethodSpec], list[dict]]:
     """The methods to run and the ones that cannot (an extra model folder that does not exist).
 
     ``extra_models`` are ``NAME=DIR`` strings; ``limit`` caps every method, ``classical_samples``
-    the classical baseline (the smaller of the two wins)."""
+    the classical baseline (the smaller of the two wins); ``pose_readout`` applies to every
+    learned model ("" = each manifest's)."""
     cap = lambda n: min(x for x in (n, limit) if x) if (n or limit) else 0  # noqa: E731
     specs: list[MethodSpec] = []
     missing: list[dict] = []
     for name in [m.strip() for m in methods.split(",") if m.strip()]:
         if name == "gmflow":
-            specs.append(MethodSpec(MAIN_LABEL, "gmflow", model, backend, cap(0), model_variant(model)))
+            specs.append(MethodSpec(MAIN_LABEL, "gmflow", model, backend, cap(0), model_variant(model), pose_readout))
         elif name == "classical":
             specs.append(MethodSpec("classical (DIS + PnP)", "classical", limit=cap(classical_samples),
                                     variant="baseline"))
@@ -121,7 +125,7 @@ def parse_methods(methods: str, model: str, extra_models: Sequence[str], backend
         if not (Path(folder) / "manifest.json").is_file():
             missing.append({"label": label, "model": folder, "reason": "no exported model (not trained)"})
             continue
-        specs.append(MethodSpec(label, "gmflow", folder, backend, cap(0), model_variant(folder)))
+        specs.append(MethodSpec(label, "gmflow", folder, backend, cap(0), model_variant(folder), pose_readout))
     labels = [s.label for s in specs]
     if len(set(labels)) != len(labels):
         raise ValueError(f"method labels must differ: {labels}")
@@ -289,7 +293,8 @@ def eval_config(spec: MethodSpec, data: Path, iterations: Sequence[int], default
                 threads: int, batch_size: int) -> EvalConfig:
     return EvalConfig(data=str(data), model=spec.model or "models/gmflow-small", method=spec.method,
                       backend=spec.backend, iterations=tuple(iterations), default_iterations=default_iterations,
-                      batch_size=batch_size, limit=spec.limit, threads=threads, name=spec.label)
+                      batch_size=batch_size, limit=spec.limit, threads=threads, name=spec.label,
+                      pose_readout=spec.pose_readout)
 
 
 def fingerprint(cfg: EvalConfig, spec: MethodSpec) -> str:
@@ -303,7 +308,8 @@ def fingerprint(cfg: EvalConfig, spec: MethodSpec) -> str:
     data = Path(cfg.data)
     key = {"method": cfg.method, "backend": cfg.backend if cfg.method == "gmflow" else "", "weights": weights,
            "data": str(data), "data_config": _file_digest(data / "config.json"), "shards": len(shard_paths(data)),
-           "iterations": list(cfg.iterations), "default_iterations": cfg.default_iterations, "limit": spec.limit}
+           "iterations": list(cfg.iterations), "default_iterations": cfg.default_iterations, "limit": spec.limit,
+           "pose_readout": cfg.pose_readout}
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()
 
 
@@ -718,6 +724,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--extra-model", action="append", default=[], metavar="NAME=DIR",
                         help="another learned variant (e.g. 'no GMC (B0)=models/gmflow-small-nogmc'); repeatable")
     parser.add_argument("--backend", choices=["onnx", "torch"], default="onnx", help="for the learned models")
+    parser.add_argument("--pose-readout", choices=("",) + READOUTS, default="", metavar="READOUT",
+                        help="readout of every learned model (onnx; default: each manifest's): the ablations "
+                             "ship the head's, so compare them like for like with 'head'")
     parser.add_argument("--sweeps", default=",".join(SWEEPS), help="comma-separated subset of " + ", ".join(SWEEPS))
     parser.add_argument("--samples-per-point", type=int, default=100,
                         help="occlusion: samples per bin; noise: samples per sigma")
@@ -738,7 +747,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if not args.fill_results:
         specs, missing = parse_methods(args.methods, args.model, args.extra_model, args.backend,
-                                       args.classical_samples, args.limit)
+                                       args.classical_samples, args.limit, args.pose_readout)
         crop = int(json.loads((Path(args.model) / "manifest.json").read_text())["input_size"]) \
             if (Path(args.model) / "manifest.json").is_file() else 128
         command = "python -m model_export.sweeps " + shlex.join(argv if argv is not None else sys.argv[1:])

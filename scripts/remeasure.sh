@@ -38,9 +38,11 @@ done
     > docs/results/polish_variants_pass3_below04_unguarded.txt
 "$PY" -m service.cli bench pipeline --model "$MODEL" --threads 2 --polish 1 2 --json docs/results/bench_pipeline.json \
     > docs/results/bench_pipeline.txt
-"$PY" -m model_export.sweeps --model "$MODEL" --sweeps iterations --methods gmflow,classical,init "${EXTRA[@]}" \
+# the sweeps read every model out with the pose head (the ablations ship the head's readout,
+# so the paper's ablations compare like for like; docs/results.md)
+"$PY" -m model_export.sweeps --model "$MODEL" --pose-readout head --sweeps iterations --methods gmflow,classical,init "${EXTRA[@]}" \
     --classical-samples 270 --out docs/results --bench-json docs/results/bench_pipeline.json
-"$PY" -m model_export.sweeps --model "$MODEL" --sweeps occlusion,noise --methods gmflow,classical,init "${EXTRA[@]}" \
+"$PY" -m model_export.sweeps --model "$MODEL" --pose-readout head --sweeps occlusion,noise --methods gmflow,classical,init "${EXTRA[@]}" \
     --samples-per-point 50 --classical-samples 270 --out docs/results --bench-json docs/results/bench_pipeline.json
 "$PY" -m model_export.figures --model "$MODEL" --out docs/results/qualitative.png
 "$PY" -m service.cli bench service --json docs/results/bench_service.json > docs/results/bench_service.txt

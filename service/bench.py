@@ -121,7 +121,7 @@ def start_server(args: argparse.Namespace, workdir: Path) -> ServerUnderTest:
     port_file, log_path = workdir / "port", workdir / "server.log"
     cmd = [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", "0", "--metrics-port", "0",
            "--health-port", "-1", "--port-file", str(port_file), "--log-level", "WARNING"]
-    for flag in ("model", "objects", "workers", "ort_threads", "queue_size"):
+    for flag in ("model", "objects", "workers", "ort_threads", "queue_size", "pose_readout"):
         value = getattr(args, flag)
         if value not in (None, ""):
             cmd += ["--" + flag.replace("_", "-"), str(value)]
@@ -139,11 +139,13 @@ def start_server(args: argparse.Namespace, workdir: Path) -> ServerUnderTest:
     return server
 
 
-def wait_serving(target: str, channel_kwargs: dict, timeout_s: float = 180.0) -> None:
+def wait_serving(target: str, channel_kwargs: dict, timeout_s: float = 180.0):
+    """Waits until ``target`` serves; returns its GetServerInfo (which model, which readout)."""
     from service.client import PoseRefinerClient, make_channel  # noqa: PLC0415
 
     with PoseRefinerClient(channel=make_channel(target, **channel_kwargs)) as client:
         client.wait_ready(timeout_s)
+        return client.server_info()
 
 
 # ----------------------------------------------------------------------------- metrics
@@ -309,6 +311,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--workers", type=int, default=None)
     g.add_argument("--ort-threads", type=int, default=None)
     g.add_argument("--queue-size", type=int, default=None)
+    g.add_argument("--pose-readout", default="", help="which pose the server reports (default: the model manifest's)")
     m = s.add_argument_group("measurement")
     m.add_argument("--rpc", choices=("RefinePose", "RefinePoses", "TrackPose"), default="RefinePose")
     m.add_argument("--scenes", type=int, default=8)
@@ -364,7 +367,8 @@ def run_service_bench(args: argparse.Namespace) -> int:
             config = (f"workers {args.workers or defaults.workers}, ort-threads {args.ort_threads or defaults.ort_threads}, "
                       f"queue {args.queue_size or defaults.queue_size}")
         try:
-            wait_serving(server.target, channel_kwargs)
+            info = wait_serving(server.target, channel_kwargs)
+            config += f"; model {info.model}, pose readout {info.pose_readout}"
             print(f"generating {args.scenes} scenes ...", file=sys.stderr)
             requests = generate_requests(objects, args.rpc, args.scenes, encoding=args.encoding)
             bench = Bench(server, requests, channel_kwargs, args.timeout)

@@ -143,6 +143,28 @@ def test_demo_starts_its_own_server(shipped_model_dir, tmp_path):
     _check_demo_report(report, overlay)
 
 
+def test_bench_service_measures_a_server_it_starts(tmp_path: Path) -> None:
+    """``gmflow bench service`` starts ``gmflow serve`` with the flags it is given (here the
+    head readout), measures latency and a one-level sweep through gRPC, and reports the stage
+    breakdown from the server's metrics; a smoke run, so what it measures is checked, not how
+    fast."""
+    out = tmp_path / "service.json"
+    result = gmflow("bench", "service", "--pose-readout", "head", "--scenes", "2", "--latency-iterations", "2",
+                    "--latency-requests", "3", "--concurrency-levels", "1", "--sweep-iterations", "2",
+                    "--sweep-duration", "1", "--warmup", "1", "--json", str(out), timeout_s=300)
+    assert result.returncode == 0, f"{result.stdout}\n{result.stderr[-3000:]}"
+    report = json.loads(out.read_text())
+    assert "pose readout head" in report["server_config"] and "pose readout head" in result.stdout
+    (latency,) = report["latency"]
+    assert latency["iterations"] == 2 and latency["count"] == latency["ok"] == 3 and latency["errors"] == 0
+    stages = latency["stages"]
+    assert stages["step"]["mean_ms"] > 0 and stages["server_total[RefinePose]"]["count"] >= 3
+    assert stages.get("align", {"mean_ms": 0.0})["mean_ms"] == 0.0  # the head readout: no alignment
+    (sweep,) = report["sweep"]
+    assert sweep["concurrency"] == 1 and sweep["ok"] >= 1 and sweep["errors"] == 0
+    assert report["server_memory"]["hwm_mib"] > 0
+
+
 def test_bench_pipeline_reports_every_stage_for_both_runtimes(tmp_path: Path) -> None:
     """``gmflow bench pipeline`` runs on the shipped model and writes every row it prints;
     a smoke run (2 repeats): what it measures is checked, not how fast."""
@@ -163,7 +185,11 @@ def test_bench_pipeline_reports_every_stage_for_both_runtimes(tmp_path: Path) ->
             row = stages[stage][runtime]
             assert row["median_ms"] > 0 and row["p90_ms"] >= row["median_ms"] and row["runs"] == 2
     assert report["compute"]["encoder"]["gflop"] > report["compute"]["step"]["gflop"] > 0
-    assert report["matmul_peak_gflops"] > 0 and not report["warnings"]
+    assert report["matmul_peak_gflops"] > 0
+    # the shipped checkpoint is the one the model was exported from; the only warning is that the
+    # eager twin reports the head's pose while the service path reads out the manifest's
+    assert report["pose_readout"] == "flow_pnp_visible_aligned"
+    assert len(report["warnings"]) == 1 and "eager twin" in report["warnings"][0], report["warnings"]
     assert "end-to-end N=2" in result.stdout and "decode JPEG" in result.stdout
     passes = stages["end_to_end_N1_passes2"]  # the service's two-pass mode: ORT only
     assert set(passes) == {"onnxruntime"} and passes["onnxruntime"]["runs"] == 2

@@ -160,7 +160,8 @@ def scenes(demo_catalog) -> dict[int, Scene]:
 def run_pipeline(pair: ModelPair, catalog: ObjectCatalog, scene: Scene,
                  iterations: int) -> tuple[list[RefinementResult], RecordingModel, RecordingRenderers]:
     model, renderers = RecordingModel(pair.onnx), RecordingRenderers(pair.renderer)
-    pipeline = RefinementPipeline(model, catalog, renderers)
+    # the network loop's parity: the pose head's readout (the other readouts post-process it; test_readout)
+    pipeline = RefinementPipeline(model, catalog, renderers, pose_readout="head")
     targets = [RefineTarget(oid, pose) for oid, pose in zip(scene.object_ids, scene.poses_init)]
     results, _, ran = pipeline.refine(scene.image, scene.K, targets, iterations, return_trace=True)
     assert ran == iterations and len(model.steps) == iterations and len(renderers.renders) == len(targets)

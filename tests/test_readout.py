@@ -176,16 +176,17 @@ def test_a_manifest_naming_an_unknown_readout_is_refused(tmp_path):
         OnnxRefinerModel(folder)
 
 
-@pytest.mark.parametrize("name, readout", [("gmflow-small", "head"), ("gmflow-small-192", "flow_pnp_visible_aligned"),
+@pytest.mark.parametrize("name, readout", [("gmflow-small", "flow_pnp_visible_aligned"),
+                                            ("gmflow-small-192", "flow_pnp_visible_aligned"),
                                             ("gmflow-small-256", "flow_pnp_visible_aligned")])
 def test_the_shipped_models_name_their_readout(name, readout):
     """A fit only where it was measured better: 256², the aligned fit 74.8 % against the fit's
     67.7, flow_pnp's 64.3 and the head's 59.5 at N = 4
     (models/gmflow-small-256/paired-visible-vs-aligned.md, paired-flow-pnp-vs-visible.md); 192²,
     69.0 against the fit's 63.2 and the head's 59.3 % (models/gmflow-small-192/
-    paired-visible-vs-aligned.md, paired-head-vs-visible.md).  The 128² default keeps the head
-    for its latency target: the aligned fit is more accurate there too (63.2 against 50.7 %,
-    models/gmflow-small/paired-head-vs-aligned.md) but opt-in (--pose-readout)."""
+    paired-visible-vs-aligned.md, paired-head-vs-visible.md); 128², the default, 63.7 against the
+    head's 50.7 % (models/gmflow-small/paired-head-vs-aligned.md), for 17 % more end-to-end
+    latency (docs/results/bench_readouts_128.txt)."""
     assert OnnxRefinerModel(REPO_ROOT / "models" / name).spec.pose_readout == readout
 
 

@@ -143,20 +143,19 @@ def test_timings_score_and_request_id_are_filled(stub, scenes, manifest):
     assert len(generated.request_id) >= 8  # the server makes one when the client sends none
 
 
-def test_pose_readout_flag_serves_the_aligned_readout(shipped_model_dir, scenes, demo_catalog, stub):
-    """`--pose-readout flow_pnp_visible_aligned` on the default model: the alignment runs (its
-    stage time is filled; the head-readout server's is 0), the poses differ from the head's,
-    and they still refine most scenes."""
-    with ServerProcess("--pose-readout", "flow_pnp_visible_aligned", model=shipped_model_dir) as proc, \
-            proc.channel() as channel:
-        aligned_stub = pb_grpc.PoseRefinerStub(channel)
-        aligned = aligned_stub.RefinePose(refine_request(scenes[1]), timeout=TIMEOUT_S)
-        head = stub.RefinePose(refine_request(scenes[1]), timeout=TIMEOUT_S)
+def test_pose_readout_flag_serves_the_head_readout(shipped_model_dir, scenes, demo_catalog, stub):
+    """The default model reads out ``flow_pnp_visible_aligned`` (its manifest); ``--pose-readout
+    head`` serves the pose head's pose instead: no alignment runs (its stage time is 0, the
+    default server's is not), the poses differ, and they still refine most scenes."""
+    with ServerProcess("--pose-readout", "head", model=shipped_model_dir) as proc, proc.channel() as channel:
+        head_stub = pb_grpc.PoseRefinerStub(channel)
+        head = head_stub.RefinePose(refine_request(scenes[1]), timeout=TIMEOUT_S)
+        aligned = stub.RefinePose(refine_request(scenes[1]), timeout=TIMEOUT_S)
         assert aligned.timings.align_ms > 0 and head.timings.align_ms == 0
         assert not np.array_equal(pose_array(aligned.pose), pose_array(head.pose))
-        info = aligned_stub.GetServerInfo(pb.GetServerInfoRequest(), timeout=TIMEOUT_S)
-        assert info.pose_readout == "flow_pnp_visible_aligned" and info.model == head.model
-        before, after = refine_errors(aligned_stub, demo_catalog, scenes[:10], TIMEOUT_S)
+        info = head_stub.GetServerInfo(pb.GetServerInfoRequest(), timeout=TIMEOUT_S)
+        assert info.pose_readout == "head" and info.model == aligned.model
+        before, after = refine_errors(head_stub, demo_catalog, scenes[:10], TIMEOUT_S)
     improved = int(np.sum(after < before - MIN_GAIN_M))
     assert improved >= 8, f"only {improved}/10 improved: before {before}, after {after}"
 
