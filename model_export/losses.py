@@ -43,13 +43,14 @@ def nearest_symmetric_pose(pose_ref: torch.Tensor, pose_gt: torch.Tensor, points
     at_candidates = pts[:, None] @ candidates[..., :3, :3].transpose(-1, -2) + candidates[..., None, :3, 3]  # (B, M, P, 3)
     at_ref = pts @ pose_ref[:, :3, :3].transpose(1, 2) + pose_ref[:, None, :3, 3]  # (B, P, 3)
     best = (at_candidates - at_ref[:, None]).norm(dim=-1).mean(dim=-1).argmin(dim=1)  # (B,)
-    return candidates[torch.arange(len(best)), best]
+    return candidates[torch.arange(len(best), device=best.device), best]
 
 
 def sequence_loss(out: RefinementOutput, batch: dict[str, torch.Tensor], gamma: float = 0.8,
                   flow_weight: float = 0.1) -> tuple[torch.Tensor, dict[str, float]]:
-    with torch.autocast("cpu", enabled=False):
-        depth, K, pose0, pose_gt = batch["source_depth"], batch["K_crop"], batch["pose_init"], batch["pose_gt"]
+    depth = batch["source_depth"]
+    with torch.autocast(depth.device.type, enabled=False):
+        K, pose0, pose_gt = batch["K_crop"], batch["pose_init"], batch["pose_gt"]
         if "symmetries" in batch:
             pose_gt = nearest_symmetric_pose(pose0, pose_gt, batch["points"], batch["symmetries"])
         mask = depth > 0
@@ -57,8 +58,8 @@ def sequence_loss(out: RefinementOutput, batch: dict[str, torch.Tensor], gamma: 
         flow_gt, coarse_mask = tg.downsample_flow(tg.pose_to_flow(points_obj, mask, K, pose_gt), mask)
         cm = coarse_mask[:, None].float()
         n = len(out.poses)
-        total = torch.zeros(())
-        last_pose = last_flow = torch.zeros(())
+        total = torch.zeros((), device=depth.device)
+        last_pose = last_flow = torch.zeros((), device=depth.device)
         for j, (pose, flow_inter) in enumerate(zip(out.poses, out.flows_inter), start=1):
             l_pose = disentangled_point_matching(pose, pose_gt, batch["points"], batch["diameter"]).mean()
             # L1 in full-resolution crop pixels inside the render mask

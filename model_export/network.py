@@ -149,7 +149,7 @@ class GMFlowEncoder(nn.Module):
         b = target.shape[0]
         feats = self.feature_encoder(normalize_image(torch.cat([render, target], dim=0)))
         f_render, f_target = feats[:b].float(), feats[b:].float()
-        with fp32():
+        with fp32(f_render.device):
             pyramid = correlation_pyramid(f_render, f_target, cfg.corr_levels)
         ctx = self.context_encoder(normalize_image(render)).float()
         hidden = torch.tanh(ctx[:, : cfg.hidden_dim])
@@ -161,9 +161,10 @@ class GMFlowEncoder(nn.Module):
         return out
 
 
-def fp32():
-    """Region where CPU autocast is off: correlation, sampling and pose maths stay float32."""
-    return torch.autocast("cpu", enabled=False)
+def fp32(device: torch.device):
+    """Region where autocast (on ``device``'s type: CPU or CUDA) is off: correlation, sampling
+    and pose maths stay float32."""
+    return torch.autocast(device.type, enabled=False)
 
 
 def correlation_pyramid(f_render: torch.Tensor, f_target: torch.Tensor, levels: int) -> list[torch.Tensor]:
@@ -373,7 +374,7 @@ class GMFlowStep(nn.Module):
     def forward(self, pyramid: list[torch.Tensor], hidden, context, geometry, flow, gmc_c=None, gmc_g=None):
         b, _, h, w = flow.shape
         grid = tg.pixel_grid(h, w, flow.device).permute(2, 0, 1)[None]  # (1, 2, h, w)
-        with fp32():
+        with fp32(flow.device):
             corr = self.lookup(pyramid, grid + flow.float())
         motion = self.motion_encoder(flow, corr)
         parts = [context, motion]
@@ -408,7 +409,7 @@ class GMFlow(nn.Module):
         """target/render (B, 3, S, S) in [0, 255]; render_depth (B, S, S) metres; K_crop (B, 3, 3);
         pose_init (B, 4, 4) object-to-camera.  Poses are detached between iterations.
         Under bf16 autocast the geometry (projection, pose update) still runs in float32."""
-        with fp32():
+        with fp32(render_depth.device):
             geometry_in = tg.source_geometry(render_depth, K_crop, pose_init[:, 2, 3])
             points = tg.backproject_depth(render_depth, K_crop, pose_init)
         enc = self.encoder(target, render, geometry_in)
@@ -423,7 +424,7 @@ class GMFlow(nn.Module):
             out.query_flows.append(flow)
             hidden, flow_inter, rot6d, trans = self.step(pyramid, hidden, enc["context"], enc["geometry"], flow,
                                                          enc.get("gmc_c"), enc.get("gmc_g"))
-            with fp32():
+            with fp32(target.device):
                 pose = tg.apply_pose_update(pose.detach(), rot6d, trans, K_crop)
                 out.poses.append(pose)
                 out.flows_inter.append(flow_inter)

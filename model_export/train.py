@@ -3,9 +3,11 @@
     python -m model_export.train --data data/train --val data/synth-v1 --out runs/small --steps 8000
 
 Resumes from ``<out>/last.pt`` when it exists.  Every checkpoint carries the model and
-training configs (plain dicts, loadable with ``torch.load(weights_only=True)``).  On several
-GPUs run it under ``torchrun``: each rank trains on its own slice of the batch stream and
-gradients are averaged (DistributedDataParallel); on one CPU it runs as is.
+training configs (plain dicts, loadable with ``torch.load(weights_only=True)``).  It trains on
+the GPU when there is one (``--device auto``), on the CPU otherwise; on several GPUs run it
+under ``torchrun``: each rank trains on its own GPU and its own slice of the batch stream, and
+gradients are averaged (DistributedDataParallel).  Shards are read and augmented on the CPU,
+then the batch moves to the device.
 """
 
 from __future__ import annotations
@@ -47,10 +49,12 @@ class TrainConfig:
     grad_clip: float = 10.0
     gamma: float = 0.8
     flow_weight: float = 0.1
-    bf16: bool = True  # CPU autocast for the convolutions; geometry and correlation stay fp32
+    bf16: bool = True  # autocast (CPU or CUDA) for the convolutions; geometry and correlation stay fp32
+    device: str = "auto"  # auto (a CUDA GPU when there is one, else the CPU) | cpu | cuda
     threads: int = 0  # 0 = torch default
     seed: int = 0
     checkpoint_every_s: float = 300.0
+    time_limit_s: float = 0.0  # stop (after saving last.pt) once this run has trained this long; 0 = no limit
     val_every: int = 1000
     val_samples: int = 96
     log_every: int = 25
@@ -149,16 +153,40 @@ def make_scheduler(opt: torch.optim.Optimizer, tc: TrainConfig) -> torch.optim.l
         anneal_strategy="linear", cycle_momentum=False)
 
 
+def resolve_device(name: str, local_rank: int = 0) -> torch.device:
+    """``--device``: auto = this rank's CUDA GPU when there is one, else the CPU."""
+    if name not in ("auto", "cpu", "cuda"):
+        raise ValueError(f"--device: expected auto, cpu or cuda, got {name!r}")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda: no CUDA device is visible to torch here")
+    if name == "cpu" or not torch.cuda.is_available():
+        return torch.device("cpu")
+    return torch.device("cuda", local_rank)
+
+
+def to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+def out_of_time(mine: bool, distributed: bool, device: torch.device) -> bool:
+    """Whether any rank is past the time limit (every rank must stop at the same step)."""
+    if not distributed:
+        return mine
+    flag = torch.tensor([int(mine)], device=device)
+    torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
+    return bool(flag.item())
+
+
 @torch.no_grad()
-def validate(model: GMFlow, val: ShardDataset, tc: TrainConfig) -> dict[str, float]:
+def validate(model: GMFlow, val: ShardDataset, tc: TrainConfig, device: torch.device) -> dict[str, float]:
     """ADD recall at 0.1 d (model points, no symmetry) at N = 1 and tc.iterations."""
     model.eval()
     n = min(len(val), tc.val_samples)
     hits = {1: 0, tc.iterations: 0}
     init_hits = 0
     for start in range(0, n, 16):
-        b = val.batch(np.arange(start, min(start + 16, n)))
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=tc.bf16):
+        b = to_device(val.batch(np.arange(start, min(start + 16, n))), device)
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=tc.bf16):
             out = model(b["target"], b["source"], b["source_depth"], b["K_crop"], b["pose_init"], tc.iterations)
         pts, d = b["points"], b["diameter"]
 
@@ -177,9 +205,11 @@ def validate(model: GMFlow, val: ShardDataset, tc: TrainConfig) -> dict[str, flo
 def train(tc: TrainConfig) -> Path:
     distributed = "RANK" in os.environ and "WORLD_SIZE" in os.environ
     rank = 0
+    device = resolve_device(tc.device, int(os.environ.get("LOCAL_RANK", 0)))
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
     if distributed:  # torchrun: one process per GPU (or CPU rank with gloo)
-        backend = "nccl" if torch.cuda.is_available() else "gloo"
-        torch.distributed.init_process_group(backend)
+        torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
         rank = torch.distributed.get_rank()
     if tc.threads:
         torch.set_num_threads(tc.threads)
@@ -187,7 +217,7 @@ def train(tc: TrainConfig) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(tc.seed + rank)
     cfg = model_config(tc)
-    model = build_model(cfg)
+    model = build_model(cfg).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, betas=tc.betas, eps=tc.eps, weight_decay=tc.weight_decay)
     sched = make_scheduler(opt, tc)
     step = 0
@@ -204,11 +234,17 @@ def train(tc: TrainConfig) -> Path:
         step = int(ckpt["step"])
         print(f"resumed from {last} at step {step}")
     elif tc.init_from:
-        report = load_initial_weights(model, load_checkpoint(tc.init_from)["model"])
+        report = load_initial_weights(model, load_checkpoint(tc.init_from, map_location=str(device))["model"])
         changed = {kind: len(keys) for kind, keys in report.items() if keys and kind != "copied"}
         print(f"initialised from {tc.init_from} ({len(report['copied'])} tensors copied"
               + "".join(f", {n} {kind}" for kind, n in changed.items()) + ")")
-    train_model = torch.nn.parallel.DistributedDataParallel(model) if distributed else model
+    if distributed:
+        ddp_devices = [device.index] if device.type == "cuda" else None
+        train_model = torch.nn.parallel.DistributedDataParallel(model, device_ids=ddp_devices)
+    else:
+        train_model = model
+    if rank == 0:
+        print(f"training on {device}" + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else ""))
     data = ShardDataset(tc.data)
     val = ShardDataset(Path(tc.val), max_samples=tc.val_samples) if tc.val else None
     for name, dataset in (("--data", data), ("--val", val)):
@@ -244,8 +280,10 @@ def train(tc: TrainConfig) -> Path:
             data.refresh()
         idx = rng.integers(0, len(data), size=tc.batch_size)
         b = data.batch(idx)
-        target = augment_target(b["target"], gen)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=tc.bf16):
+        b["target"] = augment_target(b["target"], gen)  # on the CPU, with the seeded generator
+        b = to_device(b, device)
+        target = b["target"]
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=tc.bf16):
             result = train_model(target, b["source"], b["source_depth"], b["K_crop"], b["pose_init"], tc.iterations)
         loss, parts = sequence_loss(result, b, tc.gamma, tc.flow_weight)
         opt.zero_grad(set_to_none=True)
@@ -263,7 +301,7 @@ def train(tc: TrainConfig) -> Path:
             row += [f"{sched.get_last_lr()[0]:.3e}", round(dt, 3), len(data), round(time.time() - t_start)]
             vals = ["", "", ""]
             if val is not None and step % tc.val_every == 0:
-                v = validate(model, val, tc)
+                v = validate(model, val, tc, device)
                 vals = [round(v["val_add01_init"], 4), round(v["val_add01_n1"], 4), round(v[f"val_add01_n{tc.iterations}"], 4)]
                 save(out / f"step_{step:06d}.pt")
             writer.writerow(row + vals)
@@ -274,6 +312,11 @@ def train(tc: TrainConfig) -> Path:
         if rank == 0 and time.time() - last_ckpt > tc.checkpoint_every_s:
             save(last)
             last_ckpt = time.time()
+        if tc.time_limit_s and out_of_time(time.time() - t_start > tc.time_limit_s, distributed, device):
+            # a lent machine's time runs out: keep what was trained (resume continues the schedule)
+            if rank == 0:
+                print(f"stopping at step {step} of {tc.steps}: --time-limit-s {tc.time_limit_s:g} reached")
+            break
     if rank == 0:
         save(last)
     log_file.close()

@@ -8,8 +8,8 @@ target crop.  So after the readout this module maximises the colour correlation 
 rendered pixels and the target sampled where the pose puts them, over the six pose
 parameters, at full crop resolution: Levenberg-Marquardt on the per-cell zero-mean, unit-norm
 residual (its squared sum over a cell is 2 - 2 NCC), with analytic Jacobians from the target's
-image gradients.  No second render: the cost is a few remaps of a few thousand pixels per
-iteration.
+image gradients, its normal equations formed per cell without the Jacobian itself.  No second
+render: the cost is a few remaps and array passes over a few thousand pixels per iteration.
 
 Which pixels: those of the cells that the image confirms (``service.readout.confirmed_cells``;
 every cell where fewer than ``MIN_VISIBLE_CELLS`` are), so occluders do not pull, and not
