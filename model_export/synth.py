@@ -12,8 +12,10 @@ from the source depth and the two poses (:mod:`model_export.torch_geometry`).
 Splits (``--split``): ``train`` (600 training shapes, an occluder in 60 % of scenes),
 ``train-occluded`` (the same shapes, 1-3 occluders in every scene: mostly < 0.7 visible),
 ``train-fine`` (the same shapes, initial poses about as far off as after one refinement pass:
-for the render-and-refine passes after the first) and ``synth-v1`` (the benchmark: 60 held-out
-shapes, full images and scene depth stored).
+for the render-and-refine passes after the first), ``train-flat`` (the ``train`` scenes with half
+the objects painted one flat colour: textureless parts, which the other splits lack),
+``synth-v1`` (the benchmark: 60 held-out shapes, full images and scene depth stored) and
+``synth-v1-flat`` (the benchmark's shapes, every object flat-coloured, other seeds).
 
 Everything is a function of ``(split seed, sample index)``: shards are reproducible.
 Rendering needs a GL context, which does not survive ``fork``: shards are written by
@@ -59,6 +61,8 @@ class SynthConfig:
     min_visible: float = 0.2
     shape_offset: int = 0  # 0 = training shapes; HELD_OUT_SHAPE_OFFSET = benchmark shapes
     num_shapes: int = TRAIN_SHAPES
+    # share of scenes whose object is painted one flat colour (textureless; its shading remains)
+    flat_fraction: float = 0.0
 
 
 def synth_v1_config() -> SynthConfig:
@@ -79,9 +83,20 @@ def fine_train_config() -> SynthConfig:
     return SynthConfig(rot_noise_deg=4.0, rot_noise_max_deg=20.0, trans_noise_m=(0.004, 0.004, 0.02))
 
 
+def flat_train_config() -> SynthConfig:
+    """``train`` with half the objects flat-coloured."""
+    return SynthConfig(flat_fraction=0.5)
+
+
+def flat_benchmark_config() -> SynthConfig:
+    """synth-v1's held-out shapes, every object flat-coloured."""
+    return replace(synth_v1_config(), flat_fraction=1.0)
+
+
 SPLITS = {"train": (SynthConfig, 0, False), "train-occluded": (occluded_train_config, 1, False),
-          "train-fine": (fine_train_config, 3, False),
-          "synth-v1": (synth_v1_config, 2024, True)}  # name -> (config builder, default seed, full image)
+          "train-fine": (fine_train_config, 3, False), "train-flat": (flat_train_config, 4, False),
+          "synth-v1": (synth_v1_config, 2024, True),
+          "synth-v1-flat": (flat_benchmark_config, 2025, True)}  # name -> (config builder, default seed, full image)
 
 
 def sample_initial_pose(pose_gt: np.ndarray, rng: np.random.Generator, cfg: SynthConfig) -> np.ndarray:
@@ -163,6 +178,12 @@ class SampleGenerator:
         cfg = self.cfg
         shape_seed = cfg.shape_offset + int(rng.integers(0, cfg.num_shapes))
         mesh, points, diameter = self._shape(shape_seed)
+        mesh_key: int | str = shape_seed
+        # (the extra draw only where flat objects exist, so the other splits' samples are unchanged)
+        if cfg.flat_fraction > 0 and rng.random() < cfg.flat_fraction:
+            rgb = rng.integers(40, 231, size=3)
+            # the renderer caches meshes by key: one per shape and colour (its LRU bounds them)
+            mesh, mesh_key = flat_coloured(mesh, rgb), f"flat-{shape_seed}-" + "-".join(map(str, rgb))
         K = np.array([[FOCAL, 0, IMAGE_WIDTH / 2 + rng.normal(scale=5)],
                       [0, FOCAL, IMAGE_HEIGHT / 2 + rng.normal(scale=5)], [0, 0, 1.0]])
         for _attempt in range(MAX_PLACEMENT_ATTEMPTS):
@@ -171,7 +192,7 @@ class SampleGenerator:
             u, v = rng.uniform(0, IMAGE_WIDTH), rng.uniform(0, IMAGE_HEIGHT)
             centre = np.array([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z])
             pose_gt = make_pose(random_rotation(rng), centre)
-            items = [SceneItem(shape_seed, mesh, pose_gt)]
+            items = [SceneItem(mesh_key, mesh, pose_gt)]
             if rng.random() < cfg.occluder_prob:
                 for _ in range(int(rng.integers(*cfg.occluder_count))):
                     occ_seed = int(rng.integers(0, 10_000_000))
@@ -199,7 +220,7 @@ class SampleGenerator:
         pose_init = sample_initial_pose(pose_gt, rng, cfg)
         crop = compute_crop(K, pose_init, points, cfg.crop_size, scale=float(rng.uniform(*cfg.crop_scale)))
         target_crop = warp_to_crop(image, crop)
-        source = self.renderer.render([SceneItem(shape_seed, mesh, pose_init)], crop.K_crop, cfg.crop_size, cfg.crop_size,
+        source = self.renderer.render([SceneItem(mesh_key, mesh, pose_init)], crop.K_crop, cfg.crop_size, cfg.crop_size,
                                       lighting=FIXED_LIGHTING)
         sample = {
             "target": target_crop,
@@ -230,6 +251,13 @@ class SampleGenerator:
 
     def close(self) -> None:
         self.renderer.close()
+
+
+def flat_coloured(mesh, rgb: np.ndarray):
+    """A copy of ``mesh`` with every vertex one colour (``rgb``, 0-255)."""
+    flat = mesh.copy()
+    flat.visual.vertex_colors = np.tile(np.append(np.asarray(rgb, dtype=np.uint8), 255), (len(flat.vertices), 1))
+    return flat
 
 
 def _photometric_jitter(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -304,8 +332,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, required=True, help="folder the shard_*.npz files are written to")
     parser.add_argument("--split", choices=sorted(SPLITS), default="train",
                         help="train: training shapes, occluders in 60 %% of scenes; train-occluded: occluders in "
-                             "every scene; train-fine: initial poses as far off as after one pass; synth-v1: the "
-                             "benchmark (held-out shapes, full images and scene depth). Default: train")
+                             "every scene; train-fine: initial poses as far off as after one pass; train-flat: train "
+                             "with half the objects flat-coloured (textureless); synth-v1: the benchmark (held-out "
+                             "shapes, full images and scene depth); synth-v1-flat: the benchmark's shapes, every "
+                             "object flat-coloured. Default: train")
     parser.add_argument("--num-samples", type=int, default=20000, help="default: 20000")
     parser.add_argument("--shard-size", type=int, default=250, help="samples per shard file (default: 250)")
     parser.add_argument("--workers", type=int, default=2, help="spawned render processes (default: 2)")

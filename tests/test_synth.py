@@ -149,3 +149,20 @@ def test_the_fine_split_perturbs_like_a_second_pass():
     assert 0.009 < np.median(dz) < 0.018
     rot_plain, dz_plain = errors(SynthConfig())
     assert np.median(rot_plain) > 3 * np.median(rot) and np.median(dz_plain) > 2 * np.median(dz)
+
+
+def test_flat_objects_are_one_colour(samples):
+    """``flat_fraction``: the object (scene and source render alike) is painted one flat colour,
+    so the render's chromaticity hardly varies (its shading divides out), unlike a textured one's."""
+    flat_gen = SampleGenerator(replace(CFG, flat_fraction=1.0))
+    try:
+        flat = flat_gen.generate(np.random.default_rng([5, 0, 0]))
+    finally:
+        flat_gen.close()
+
+    def albedo_spread(sample):  # colour spread inside the render, normalised by brightness (shading)
+        rgb = sample["source"][sample["source_depth"] > 0].astype(np.float64)
+        chroma = rgb / (rgb.sum(axis=1, keepdims=True) + 1e-6)
+        return chroma.std(axis=0).mean()
+
+    assert albedo_spread(flat) < 0.01 < albedo_spread(samples[0])
