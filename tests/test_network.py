@@ -1,8 +1,10 @@
 """GMFlow in PyTorch at the tiny size: shapes through every module, the GMC formula, the
-identity pose update at initialisation, the ablation flags, and one optimisation step."""
+identity pose update at initialisation, the ablation flags, one optimisation step, and the
+training loop itself (its log, checkpoints, resume, time limit and device choice)."""
 
 from __future__ import annotations
 
+import csv
 import math
 from dataclasses import replace
 
@@ -437,8 +439,6 @@ def test_training_runs_checkpoints_and_resumes_on_the_cpu(cfg, tmp_path, capsys)
     """A few steps of the real loop on a tiny shard: the metrics log gets a row every
     ``log_every`` steps (validation every ``val_every``, with its checkpoint), ``last.pt``
     holds the step, and a second run with more steps resumes from it instead of restarting."""
-    import csv
-
     from model_export.synth import SynthConfig, write_shard
     from model_export.train import TrainConfig, load_checkpoint, train
 
