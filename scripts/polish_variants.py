@@ -49,7 +49,9 @@ def main() -> None:
     args = parser.parse_args()
 
     data = load_benchmark(args.data, args.limit)
-    gmflow = OnnxGMFlowPasses(args.model, args.threads, 4, ProceduralObjects())
+    # from the head readout's poses, as the published variants were (README "Polish": the aligned
+    # readout leaves the polish nothing to fix)
+    gmflow = OnnxGMFlowPasses(args.model, args.threads, 4, ProceduralObjects(), pose_readout="head")
     gmflow.attach(data)
     n = len(data["diameter"])
     batch = {k: v for k, v in data.items() if not k.startswith("_")}

@@ -24,10 +24,20 @@ EXTRA=(--extra-model "A0 +5k fine-tune (control)=$ABLATIONS/gmflow-small-control
        --extra-model "C0 no shape constraint (+5k fine-tune)=$ABLATIONS/gmflow-small-noshape")
 
 set -x
+# the manifest's readout (eval-synth-v1, eval-synth-v1-passes3) and the head's, under the names
+# the README cites: the passes and polish tables are the head readout's
 "$PY" -m model_export.evaluate --model "$MODEL" --data data/synth-v1 --threads 2
-"$PY" -m model_export.evaluate --model "$MODEL" --data data/synth-v1 --threads 2 --passes 4
+"$PY" -m model_export.evaluate --model "$MODEL" --data data/synth-v1 --threads 2 --passes 3
+"$PY" -m model_export.evaluate --model "$MODEL" --data data/synth-v1 --threads 2 --passes 3 --polish 2 \
+    --out "$MODEL/eval-synth-v1-passes3-polish2-aligned-readout"
+"$PY" -m model_export.evaluate --model "$MODEL" --data data/synth-v1 --threads 2 --pose-readout head \
+    --out "$MODEL/eval-synth-v1-head-readout"
+"$PY" -m model_export.evaluate --model "$MODEL" --data data/synth-v1 --threads 2 --passes 4 --pose-readout head \
+    --out "$MODEL/eval-synth-v1-passes4"
 for passes in 1 2 3; do
-    "$PY" -m model_export.evaluate --model "$MODEL" --data data/synth-v1 --threads 2 --passes "$passes" --polish 2
+    name=$([ "$passes" -gt 1 ] && echo "passes$passes-")polish2
+    "$PY" -m model_export.evaluate --model "$MODEL" --data data/synth-v1 --threads 2 --passes "$passes" --polish 2 \
+        --pose-readout head --out "$MODEL/eval-synth-v1-$name"
 done
 "$PY" scripts/polish_variants.py --model "$MODEL" --passes 1 --variants '[{}, {"dis_preset": 1}]' \
     > docs/results/polish_variants_pass1.txt
@@ -36,8 +46,9 @@ done
 "$PY" scripts/polish_variants.py --model "$MODEL" --passes 3 --max-visib 0.4 \
     --variants '[{}, {"min_alignment": -1.0, "alignment_tolerance": 2.0}]' \
     > docs/results/polish_variants_pass3_below04_unguarded.txt
-"$PY" -m service.cli bench pipeline --model "$MODEL" --threads 2 --polish 1 2 --json docs/results/bench_pipeline.json \
-    > docs/results/bench_pipeline.txt
+# the Performance tables are the head readout's; --readouts adds what the aligned one costs
+"$PY" -m service.cli bench pipeline --model "$MODEL" --threads 2 --polish 1 2 --pose-readout head \
+    --readouts head flow_pnp_visible_aligned --json docs/results/bench_pipeline.json > docs/results/bench_pipeline.txt
 # the sweeps read every model out with the pose head (the ablations ship the head's readout,
 # so the paper's ablations compare like for like; docs/results.md)
 "$PY" -m model_export.sweeps --model "$MODEL" --pose-readout head --sweeps iterations --methods gmflow,classical,init "${EXTRA[@]}" \
@@ -45,4 +56,5 @@ done
 "$PY" -m model_export.sweeps --model "$MODEL" --pose-readout head --sweeps occlusion,noise --methods gmflow,classical,init "${EXTRA[@]}" \
     --samples-per-point 50 --classical-samples 270 --out docs/results --bench-json docs/results/bench_pipeline.json
 "$PY" -m model_export.figures --model "$MODEL" --out docs/results/qualitative.png
-"$PY" -m service.cli bench service --json docs/results/bench_service.json > docs/results/bench_service.txt
+"$PY" -m service.cli bench service --pose-readout head --json docs/results/bench_service.json \
+    > docs/results/bench_service.txt

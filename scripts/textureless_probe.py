@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from model_export.synth import flat_coloured
 from service.readout import READOUTS
 
 FLAT_RGB = (170, 150, 120)  # one colour for every vertex: a painted, untextured part
@@ -35,9 +36,7 @@ def flat_copy(objects: Path, out: Path) -> Path:
 
     shutil.copytree(objects, out)
     for ply in out.glob("obj_*.ply"):
-        mesh = trimesh.load(ply, force="mesh", process=False)
-        mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=np.tile([*FLAT_RGB, 255], (len(mesh.vertices), 1)))
-        mesh.export(ply)
+        flat_coloured(trimesh.load(ply, force="mesh", process=False), np.array(FLAT_RGB)).export(ply)
     return out
 
 
@@ -69,19 +68,19 @@ def main() -> None:
             with Renderer(WIDTH, HEIGHT) as renderer:
                 # the same seeds for both catalogs: same objects, poses, lighting, background, starts
                 scenes = [make_scene(catalog, renderer, np.random.default_rng(args.seed + i)) for i in range(args.scenes)]
+            add_d = lambda pose, s: add(pose, s.poses_gt[0], catalog.get(s.object_ids[0]).points) \
+                / catalog.get(s.object_ids[0]).info.diameter  # noqa: E731
+            initial = np.array([add_d(s.poses_init[0], s) for s in scenes])
             for readout in args.readouts:
                 pipeline = RefinementPipeline(model, catalog, renderers, pose_readout=readout)
                 errors, scores = [], []
                 for scene in scenes:
-                    obj = catalog.get(scene.object_ids[0])
                     results, _, _ = pipeline.refine(scene.image, scene.K, [RefineTarget(scene.object_ids[0],
                                                                                          scene.poses_init[0])],
                                                     args.iterations)
-                    errors.append(add(results[0].pose, scene.poses_gt[0], obj.points) / obj.info.diameter)
+                    errors.append(add_d(results[0].pose, scene))
                     scores.append(results[0].score)
                 errors = np.array(errors)
-                initial = np.array([add(s.poses_init[0], s.poses_gt[0], catalog.get(s.object_ids[0]).points)
-                                    / catalog.get(s.object_ids[0]).info.diameter for s in scenes])
                 rows[f"{kind} {readout}"] = {"add01": float(np.mean(errors < 0.1)), "median_add_d": float(np.median(errors)),
                                              "initial_add01": float(np.mean(initial < 0.1)),
                                              "median_score": float(np.median(scores))}

@@ -152,7 +152,7 @@ class PhotometricAlignment:
         inv_norm = np.where(cell_norm > FLAT_CELL_NORM, 1.0 / cell_norm, 0.0)  # (cells,)
         return residual, cost, (sampled, seen_hat, inv_norm)
 
-    def _pixel_derivatives(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def pixel_derivatives(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(M, 6) d u / d x and d v / d x of every pixel's crop position at x = 0."""
         t = pose[:3, 3]
         arm = self.px.points @ pose[:3, :3].T  # (M, 3) the point relative to the object's origin, camera frame
@@ -172,21 +172,9 @@ class PhotometricAlignment:
         dv[:, 3], dv[:, 4], dv[:, 5] = 0.0, av * t[2] / fy, av * t[1] + bv * t[2]
         return du, dv
 
-    def jacobian(self, pose: np.ndarray, cache) -> np.ndarray:
-        """(3M, 6) d residual / d x at x = 0 (``perturbed``'s parameters), rows pixel-major.
-        The solver does not build it (``normal_equations``); the tests check one against the other."""
-        sampled, seen_hat, inv_norm = cache
-        du, dv = self._pixel_derivatives(pose)  # (M, 6)
-        grad_u, grad_v = sampled[:, 3:6], sampled[:, 6:9]  # (M, 3) target colour gradients
-        d_seen = grad_u[:, :, None] * du[:, None, :] + grad_v[:, :, None] * dv[:, None, :]  # (M, 3, 6)
-        d_seen = self.px.centred(d_seen.reshape(len(du), -1)).reshape(d_seen.shape)
-        # d(b / |b|) = (I - b_hat b_hat^T) db / |b|, per cell over its pixels and channels
-        along = self.px.per_pixel(self.px.cell_sums(np.einsum("mc,mck->mk", seen_hat, d_seen)))  # (M, 6)
-        J = (d_seen - seen_hat[:, :, None] * along[:, None, :]) * self.px.per_pixel(inv_norm)[:, None, None]
-        return J.reshape(-1, 6)
-
     def normal_equations(self, pose: np.ndarray, cache, residual: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(J^T J (6, 6), J^T r (6,)) of ``jacobian`` without building J (3M x 6).  Per cell c,
+        """(J^T J (6, 6), J^T r (6,)) of the residual's Jacobian J (3M x 6, d residual / d x at
+        x = 0, ``perturbed``'s parameters) without building J.  Per cell c,
         with D (3 n_c x 6) the raw colour derivatives (grad_u du^T + grad_v dv^T per pixel and
         channel), P the per-channel centring, b_hat the centred target colours over their norm |b|
         (s = b_hat^T b_hat: 1 up to the norm's epsilon) and a = D^T b_hat:
@@ -195,7 +183,7 @@ class PhotometricAlignment:
         cell), and J_c^T r_c = (D^T r_c - a b_hat^T r_c) / |b| (r is centred)."""
         sampled, seen_hat, inv_norm = cache
         px = self.px
-        du, dv = self._pixel_derivatives(pose)  # (M, 6)
+        du, dv = self.pixel_derivatives(pose)  # (M, 6)
         grad_u, grad_v = sampled[:, 3:6], sampled[:, 6:9]  # (M, 3)
         cell_weight = inv_norm * inv_norm  # (cells,) 1 / |b|^2
         w = px.per_pixel(cell_weight)  # (M,)

@@ -65,12 +65,25 @@ def test_each_accepted_step_raises_the_correlation(demo_catalog, renderer):
     assert cost_more <= cost_after
 
 
+def explicit_jacobian(problem: PhotometricAlignment, pose: np.ndarray, cache) -> np.ndarray:
+    """(3M, 6) d residual / d x, built the direct way (the solver forms only J^T J and J^T r):
+    d(b / |b|) = (I - b_hat b_hat^T) P db / |b| per cell, P the per-channel centring."""
+    sampled, seen_hat, inv_norm = cache
+    px = problem.px
+    du, dv = problem.pixel_derivatives(pose)  # (M, 6)
+    d_seen = sampled[:, 3:6, None] * du[:, None, :] + sampled[:, 6:9, None] * dv[:, None, :]  # (M, 3, 6)
+    d_seen = px.centred(d_seen.reshape(len(du), -1)).reshape(d_seen.shape)
+    along = px.per_pixel(px.cell_sums(np.einsum("mc,mck->mk", seen_hat, d_seen)))  # (M, 6)
+    J = (d_seen - seen_hat[:, :, None] * along[:, None, :]) * px.per_pixel(inv_norm)[:, None, None]
+    return J.reshape(-1, 6)
+
+
 def test_the_jacobian_points_where_the_cost_falls(demo_catalog, renderer):
-    """The analytic gradient of the cost against central differences over steps of ~0.3 px."""
+    """The solver's analytic gradient of the cost against central differences over steps of ~0.3 px."""
     _, K, source, target, projector, _, start = aligned_case(demo_catalog, renderer, 1)
     problem = PhotometricAlignment(usable_pixels(projector, source.mask, source.rgb, None, 3000), K, target)
     residual, _, cache = problem.evaluate(start)
-    analytic = 2.0 * problem.jacobian(start, cache).T @ residual.reshape(-1)
+    analytic = 2.0 * problem.normal_equations(start, cache, residual)[1]
     steps = np.array([np.radians(0.1)] * 3 + [0.3, 0.3, 0.003])
     numeric = np.array([(problem.evaluate(perturbed(start, h * e, K))[1] - problem.evaluate(perturbed(start, -h * e, K))[1])
                         / (2 * h) for h, e in zip(steps, np.eye(6))])
@@ -86,7 +99,7 @@ def test_the_normal_equations_equal_those_of_the_explicit_jacobian(demo_catalog,
     occluded[:, int(0.6 * SIZE):] = 255  # a flat white occluder: cells with no colour variation
     problem = PhotometricAlignment(usable_pixels(projector, source.mask, source.rgb, None, 3000), K, occluded)
     residual, _, cache = problem.evaluate(start)
-    J = problem.jacobian(start, cache)
+    J = explicit_jacobian(problem, start, cache)
     H, g = problem.normal_equations(start, cache, residual)
     np.testing.assert_allclose(H, J.T @ J, rtol=1e-9, atol=1e-9 * np.abs(J.T @ J).max())
     np.testing.assert_allclose(g, J.T @ residual.reshape(-1), rtol=1e-9, atol=1e-9 * np.abs(J.T @ residual.reshape(-1)).max())
