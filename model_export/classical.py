@@ -2,7 +2,7 @@
 
 The refiner itself (DIS optical flow + RANSAC PnP, OpenCV only) is :mod:`service.classical`,
 which the service also runs as its optional polish after GMFlow; this module adapts it to the
-shards that ``model_export.evaluate`` reads.
+shards that ``model_export.evaluation`` reads.
 """
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from model_export.evaluation.shards import ShardArrays
 from service.classical import ClassicalConfig, ClassicalRefiner, RigidObject
 from service.rendering import Renderer
 
@@ -19,7 +20,7 @@ if TYPE_CHECKING:
 
 
 class ShardClassicalRefiner:
-    """The classical baseline on benchmark shards (``model_export.evaluate``'s BatchRefiner).
+    """The classical baseline on benchmark shards (a ``model_export.evaluation.refiners.BatchRefiner``).
 
     Shards hold each sample's full camera ``image`` (written for ``synth-v1``), ``K``,
     ``pose_init``, ``points``, ``diameter`` and ``shape_seed``; the mesh is rebuilt from its seed
@@ -30,8 +31,6 @@ class ShardClassicalRefiner:
     """
 
     def __init__(self, config: ClassicalConfig | None = None, max_meshes: int = 64) -> None:
-        from model_export.evaluate import ShardArrays  # noqa: PLC0415
-
         self.config = config or ClassicalConfig()
         self.max_meshes = max_meshes
         self._refiner: ClassicalRefiner | None = None

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from model_export.evaluate import visibility_masks
+from model_export.evaluation.report import visibility_masks
 from model_export.sweeps import markdown_table
 
 

@@ -42,7 +42,7 @@ from typing import Sequence
 import cv2
 import numpy as np
 
-from model_export.evaluate import load_benchmark
+from model_export.evaluation.shards import load_benchmark
 from model_export.synth import IMAGE_HEIGHT, IMAGE_WIDTH
 from service import geometry as geo
 from service import metrics

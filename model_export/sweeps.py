@@ -47,7 +47,9 @@ from typing import Sequence
 
 import numpy as np
 
-from model_export.evaluate import VISIBILITY_BINS, EvalConfig, SampleErrors, run, summarize
+from model_export.evaluation.config import EvalConfig
+from model_export.evaluation.loop import SampleErrors, run
+from model_export.evaluation.report import VISIBILITY_BINS, summarize
 from model_export.synth import FULL_IMAGE_KEYS, SHARD_KEYS, SynthConfig, generate_shards, synth_v1_config
 from service.readout import READOUTS
 
@@ -321,7 +323,7 @@ OPTIONAL_ERROR_FIELDS = ("vsd", "symmetric", "translation_err", "add_true_depth"
 def evaluate_cached(spec: MethodSpec, data: Path, iterations: Sequence[int], default_iterations: int,
                     cache_dir: Path, threads: int = 2, batch_size: int = 8,
                     progress: bool = True) -> tuple[SampleErrors, dict]:
-    """``model_export.evaluate.run`` + ``summarize`` for one method on one set, reusing the
+    """``model_export.evaluation.loop.run`` + ``report.summarize`` for one method on one set, reusing the
     cached per-sample errors when nothing they depend on changed."""
     cfg = eval_config(spec, data, iterations, default_iterations, threads, batch_size)
     key = fingerprint(cfg, spec)

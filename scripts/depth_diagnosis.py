@@ -23,7 +23,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from model_export.evaluate import load_benchmark
+from model_export.evaluation.shards import load_benchmark
 from service import geometry as geo
 from service import metrics
 from service.model import OnnxRefinerModel

@@ -14,7 +14,10 @@ from __future__ import annotations
 import numpy as np
 from tqdm import tqdm
 
-from model_export.evaluate import OnnxGMFlow, load_benchmark, probe_parser, visibility_masks
+from model_export.evaluation.probes import probe_parser
+from model_export.evaluation.refiners import OnnxGMFlow
+from model_export.evaluation.report import visibility_masks
+from model_export.evaluation.shards import load_benchmark
 from service import geometry as geo
 from service import metrics
 from service.readout import flow_pnp_pose

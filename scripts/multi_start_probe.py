@@ -25,7 +25,10 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from model_export.evaluate import OnnxGMFlowPasses, ProceduralObjects, load_benchmark, probe_parser, recall_table
+from model_export.evaluation.objects import ProceduralObjects
+from model_export.evaluation.probes import probe_parser, recall_table
+from model_export.evaluation.refiners import OnnxGMFlowPasses
+from model_export.evaluation.shards import load_benchmark
 from service import metrics
 from service.errors import InvalidArgument
 from service.pipeline import RefineTarget, StageTimes

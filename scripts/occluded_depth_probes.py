@@ -28,7 +28,9 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
-from model_export.evaluate import VISIBILITY_BINS, BenchmarkObjects, ProceduralObjects, ShardArrays, load_benchmark
+from model_export.evaluation.objects import BenchmarkObjects, ProceduralObjects
+from model_export.evaluation.report import VISIBILITY_BINS
+from model_export.evaluation.shards import ShardArrays, load_benchmark
 from service import geometry as geo
 from service import metrics
 from service.classical import ClassicalRefiner, RigidObject, polish_config

@@ -17,7 +17,8 @@ import collections
 
 import numpy as np
 
-from model_export.evaluate import OnnxGMFlow, load_benchmark
+from model_export.evaluation.refiners import OnnxGMFlow
+from model_export.evaluation.shards import load_benchmark
 from service import geometry as geo
 from service import metrics
 from service.alignment import AlignmentConfig, align_pose, usable_pixels

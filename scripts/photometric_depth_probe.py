@@ -31,7 +31,9 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from model_export.evaluate import OnnxGMFlow, load_benchmark, probe_parser, recall_table
+from model_export.evaluation.probes import probe_parser, recall_table
+from model_export.evaluation.refiners import OnnxGMFlow
+from model_export.evaluation.shards import load_benchmark
 from service import geometry as geo
 from service import metrics
 from service.alignment import RIM_CROP_FRACTION, AlignmentConfig, align_pose, perturbed, usable_pixels

@@ -20,7 +20,10 @@ from dataclasses import asdict
 import numpy as np
 
 from model_export.classical import ShardClassicalRefiner
-from model_export.evaluate import VISIBILITY_BINS, OnnxGMFlowPasses, ProceduralObjects, load_benchmark
+from model_export.evaluation.objects import ProceduralObjects
+from model_export.evaluation.refiners import OnnxGMFlowPasses
+from model_export.evaluation.report import VISIBILITY_BINS
+from model_export.evaluation.shards import load_benchmark
 from service import metrics
 from service.classical import ClassicalConfig, polish_config
 

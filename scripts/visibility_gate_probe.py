@@ -21,8 +21,10 @@ import time
 import numpy as np
 from tqdm import tqdm
 
-from model_export.evaluate import (OnnxGMFlow, ShardArrays, auroc, has_scene_depth, load_benchmark, probe_parser,
-                                     recall_table, visibility_masks)
+from model_export.evaluation.probes import probe_parser, recall_table
+from model_export.evaluation.refiners import OnnxGMFlow
+from model_export.evaluation.report import auroc, visibility_masks
+from model_export.evaluation.shards import ShardArrays, has_scene_depth, load_benchmark
 from model_export.synth import SCENE_DEPTH_KEY, decode_scene_depth
 from service import geometry as geo
 from service import metrics

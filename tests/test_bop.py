@@ -298,16 +298,17 @@ def test_command_line_writes_shards_from_a_results_csv(tiny_bop, dataset, tmp_pa
 
 def test_evaluate_scores_bop_shards_with_the_datasets_meshes(tiny_bop, dataset, tmp_path):
     """VSD on BOP shards needs the models folder (``--meshes``); without it the report says so."""
-    from model_export import evaluate as ev
+    from model_export.evaluation.config import EvalConfig
+    from model_export.evaluation.report import evaluate
 
     root, _ = tiny_bop
     instances = list(dataset.instances())
     bop.write_shards(dataset, instances, bop.noisy_initial_poses(instances, seed=8), tmp_path / "shards",
                      crop_size=CROP, full_image=True)
-    base = ev.EvalConfig(data=str(tmp_path / "shards"), method="init", iterations=(1,), default_iterations=1)
-    without = ev.evaluate(replace(base, out=str(tmp_path / "a")), progress=False)
+    base = EvalConfig(data=str(tmp_path / "shards"), method="init", iterations=(1,), default_iterations=1)
+    without = evaluate(replace(base, out=str(tmp_path / "a")), progress=False)
     assert "AR_VSD" not in without["bop"]["init"] and "--meshes" in without["bop_note"]
-    with_meshes = ev.evaluate(replace(base, out=str(tmp_path / "b"), meshes=str(root / "models")), progress=False)
+    with_meshes = evaluate(replace(base, out=str(tmp_path / "b"), meshes=str(root / "models")), progress=False)
     assert 0.0 <= with_meshes["bop"]["init"]["AR_VSD"] <= 100.0
     # MSSD/MSPD do not depend on where the (here symmetry-free) objects come from
     assert with_meshes["bop"]["init"]["AR_MSSD"] == without["bop"]["init"]["AR_MSSD"]

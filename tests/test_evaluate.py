@@ -10,7 +10,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from model_export import evaluate as ev
+from model_export.evaluation.config import EvalConfig
+from model_export.evaluation.loop import with_true_depth
+from model_export.evaluation.objects import ProceduralObjects, VsdScorer
+from model_export.evaluation.report import evaluate
+from model_export.evaluation.shards import ShardArrays, load_benchmark, shard_symmetries
 from model_export.synth import SCENE_DEPTH_KEY, decode_scene_depth, synth_v1_config, write_shard
 from service import metrics
 from service.geometry import make_pose
@@ -41,10 +45,10 @@ def test_full_image_sets_store_the_scene_depth_in_metres(tiny_set):
 
 
 def test_vsd_scorer_gives_zero_at_the_truth_and_one_for_a_disjoint_estimate(tiny_set):
-    data = ev.load_benchmark(tiny_set)
-    objects = ev.ProceduralObjects()
-    scorer = ev.VsdScorer(objects, 640, 480)
-    depth = ev.ShardArrays("the test", SCENE_DEPTH_KEY)
+    data = load_benchmark(tiny_set)
+    objects = ProceduralObjects()
+    scorer = VsdScorer(objects, 640, 480)
+    depth = ShardArrays("the test", SCENE_DEPTH_KEY)
     depth.attach(data)
     try:
         i = int(np.argmax(data["visib_fract"]))
@@ -60,9 +64,9 @@ def test_vsd_scorer_gives_zero_at_the_truth_and_one_for_a_disjoint_estimate(tiny
 
 
 def test_evaluate_the_initial_poses(tiny_set, tmp_path):
-    cfg = ev.EvalConfig(data=str(tiny_set), method="init", iterations=(1,), default_iterations=1, out=str(tmp_path))
-    report = ev.evaluate(cfg, progress=False)
-    data = ev.load_benchmark(tiny_set)
+    cfg = EvalConfig(data=str(tiny_set), method="init", iterations=(1,), default_iterations=1, out=str(tmp_path))
+    report = evaluate(cfg, progress=False)
+    data = load_benchmark(tiny_set)
     add = np.array([metrics.add(p0, gt, pts) for p0, gt, pts in zip(data["pose_init"].astype(np.float64),
                                                                     data["pose_gt"].astype(np.float64),
                                                                     data["points"].astype(np.float64))])
@@ -82,9 +86,9 @@ def test_evaluate_the_initial_poses(tiny_set, tmp_path):
 
 
 def test_evaluate_the_shipped_model_improves_vsd_on_average(tiny_set, tmp_path):
-    cfg = ev.EvalConfig(data=str(tiny_set), model=str(model_dir()), iterations=(1, 4), default_iterations=4,
+    cfg = EvalConfig(data=str(tiny_set), model=str(model_dir()), iterations=(1, 4), default_iterations=4,
                         out=str(tmp_path))
-    report = ev.evaluate(cfg, progress=False)
+    report = evaluate(cfg, progress=False)
     errors = np.load(tmp_path / "errors.npz")["vsd"]
     assert errors[:, 1].mean() < errors[:, 0].mean()  # refined poses (N = 4) against the initial ones
     assert report["bop"]["N=4"]["AR_VSD"] >= report["bop"]["init"]["AR_VSD"]
@@ -94,7 +98,7 @@ def test_a_set_without_scene_depth_reports_why_vsd_is_missing(tmp_path):
     folder = tmp_path / "set"
     folder.mkdir()
     write_shard((replace(synth_v1_config(), num_shapes=3), 7, 0, 2, str(folder), False))
-    report = ev.evaluate(ev.EvalConfig(data=str(folder), method="init", iterations=(1,), default_iterations=1,
+    report = evaluate(EvalConfig(data=str(folder), method="init", iterations=(1,), default_iterations=1,
                                        out=str(tmp_path / "out")), progress=False)
     assert "AR_VSD" not in report["bop"]["init"]
     assert "no scene depth" in report["bop_note"]
@@ -104,28 +108,28 @@ def test_shard_symmetries_drop_the_identity_padding():
     flip = np.diag([-1.0, -1.0, 1.0, 1.0])  # 180 deg about z
     padded = np.tile(np.eye(4, dtype=np.float32), (8, 1, 1))
     padded[1] = flip
-    syms = ev.shard_symmetries(padded)
+    syms = shard_symmetries(padded)
     assert len(syms) == 2
     np.testing.assert_allclose(syms[0], np.eye(4))
     np.testing.assert_allclose(syms[1], flip)
-    assert len(ev.shard_symmetries(np.tile(np.eye(4), (8, 1, 1)))) == 1  # no symmetry: ADD, not ADD-S
+    assert len(shard_symmetries(np.tile(np.eye(4), (8, 1, 1)))) == 1  # no symmetry: ADD, not ADD-S
 
 
 def test_with_true_depth_keeps_the_rotation_and_the_viewing_ray():
     gt = make_pose(np.eye(3), [0.05, -0.02, 0.80])
     pose = make_pose(np.diag([1.0, -1.0, -1.0]), [0.06, -0.03, 0.90])
-    fixed = ev.with_true_depth(pose, gt)
+    fixed = with_true_depth(pose, gt)
     assert fixed[2, 3] == pytest.approx(0.80)
     np.testing.assert_allclose(fixed[:2, 3] / fixed[2, 3], pose[:2, 3] / pose[2, 3])  # same image position
     np.testing.assert_allclose(fixed[:3, :3], pose[:3, :3])
     along_ray = make_pose(gt[:3, :3], gt[:3, 3] * 1.1)  # only a depth error
-    np.testing.assert_allclose(ev.with_true_depth(along_ray, gt), gt, atol=1e-12)
+    np.testing.assert_allclose(with_true_depth(along_ray, gt), gt, atol=1e-12)
 
 
 def test_the_error_budget_of_the_initial_poses_matches_a_direct_computation(tiny_set, tmp_path):
-    cfg = ev.EvalConfig(data=str(tiny_set), method="init", iterations=(1,), default_iterations=1, out=str(tmp_path))
-    report = ev.evaluate(cfg, progress=False)
-    data = ev.load_benchmark(tiny_set)
+    cfg = EvalConfig(data=str(tiny_set), method="init", iterations=(1,), default_iterations=1, out=str(tmp_path))
+    report = evaluate(cfg, progress=False)
+    data = load_benchmark(tiny_set)
     p0, gt = data["pose_init"].astype(np.float64), data["pose_gt"].astype(np.float64)
     pts, d = data["points"].astype(np.float64), data["diameter"].astype(np.float64)
     dt = np.abs(p0[:, :3, 3] - gt[:, :3, 3]) / d[:, None]
@@ -133,7 +137,7 @@ def test_the_error_budget_of_the_initial_poses_matches_a_direct_computation(tiny
     for axis, column in zip("xyz", dt.T):
         assert budget["median_translation_error_over_diameter"]["init"][axis] == pytest.approx(np.median(column), abs=1e-4)
     add = np.array([metrics.add(p, g, x) for p, g, x in zip(p0, gt, pts)])
-    add_true_z = np.array([metrics.add(ev.with_true_depth(p, g), g, x) for p, g, x in zip(p0, gt, pts)])
+    add_true_z = np.array([metrics.add(with_true_depth(p, g), g, x) for p, g, x in zip(p0, gt, pts)])
     assert budget["failures"]["init"] == int((add >= 0.1 * d).sum())
     assert budget["failures_with_depth_error_over_0.1d"]["init"] == int(((add >= 0.1 * d) & (dt[:, 2] >= 0.1)).sum())
     assert budget["add_recall_with_true_depth_pct"]["ADD-0.1d all"]["init"] == pytest.approx(
@@ -145,7 +149,7 @@ def test_the_error_budget_of_the_initial_poses_matches_a_direct_computation(tiny
 
 def _evaluate_n2(tiny_set, out, **fields) -> dict:
     """The shipped model on the tiny set at N = 2, report in ``out``; ``fields`` set EvalConfig."""
-    return ev.evaluate(ev.EvalConfig(data=str(tiny_set), model=str(model_dir()), iterations=(2,), default_iterations=2,
+    return evaluate(EvalConfig(data=str(tiny_set), model=str(model_dir()), iterations=(2,), default_iterations=2,
                                      out=str(out), **fields), progress=False)
 
 
@@ -177,8 +181,8 @@ def test_evaluate_with_polish_adds_one_column_after_the_passes(tiny_set, tmp_pat
 
 def test_passes_need_the_onnx_gmflow_refiner(tiny_set, tmp_path):
     with pytest.raises(ValueError, match="--passes"):
-        ev.evaluate(ev.EvalConfig(data=str(tiny_set), method="init", iterations=(1,), default_iterations=1, passes=2,
+        evaluate(EvalConfig(data=str(tiny_set), method="init", iterations=(1,), default_iterations=1, passes=2,
                                   out=str(tmp_path)), progress=False)
     with pytest.raises(ValueError, match="--polish"):
-        ev.evaluate(ev.EvalConfig(data=str(tiny_set), method="classical", iterations=(1,), default_iterations=1,
+        evaluate(EvalConfig(data=str(tiny_set), method="classical", iterations=(1,), default_iterations=1,
                                   polish=1, out=str(tmp_path)), progress=False)

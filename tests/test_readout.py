@@ -191,11 +191,12 @@ def test_the_shipped_models_name_their_readout(name, readout):
 
 
 def test_evaluate_refuses_a_readout_where_there_is_no_loop():
-    from model_export import evaluate as ev
+    from model_export.evaluation.config import EvalConfig
+    from model_export.evaluation.refiners import make_refiner
 
     for method in ("init", "classical"):
         with pytest.raises(ValueError, match="--pose-readout"):
-            ev.make_refiner(ev.EvalConfig(method=method, pose_readout="flow_pnp"))
+            make_refiner(EvalConfig(method=method, pose_readout="flow_pnp"))
 
 
 def test_the_readout_changes_what_is_reported_not_the_loop(tmp_path):
@@ -204,17 +205,18 @@ def test_the_readout_changes_what_is_reported_not_the_loop(tmp_path):
     for the pose it reports."""
     from dataclasses import replace
 
-    from model_export import evaluate as ev
+    from model_export.evaluation.refiners import OnnxGMFlow
+    from model_export.evaluation.shards import load_benchmark
     from model_export.synth import synth_v1_config, write_shard
 
     size = json.loads((model_dir() / "manifest.json").read_text())["input_size"]
     write_shard((replace(synth_v1_config(), num_shapes=2, crop_size=size), 99, 0, 4, str(tmp_path), False))
-    data = ev.load_benchmark(tmp_path)
+    data = load_benchmark(tmp_path)
     batch = {k: v for k, v in data.items() if k != "_shards"}
     traces = {}
     align_ms = {}
     for readout in ("head", "flow_pnp", "flow_pnp_visible", "flow_pnp_visible_aligned"):
-        refiner = ev.OnnxGMFlow(str(model_dir()), threads=1, pose_readout=readout)
+        refiner = OnnxGMFlow(str(model_dir()), threads=1, pose_readout=readout)
         results, times, _ = refiner.pipeline.iterate(refiner.prepared(batch), 3, return_trace=True)
         traces[readout], align_ms[readout] = results, times.ms["align"]
     assert align_ms["flow_pnp_visible"] == 0.0 < align_ms["flow_pnp_visible_aligned"]
@@ -232,13 +234,14 @@ def test_the_score_drops_where_the_image_does_not_show_the_object(tmp_path):
     image confirms the object, the score falls to ~0 whatever the flow agrees with."""
     from dataclasses import replace
 
-    from model_export import evaluate as ev
+    from model_export.evaluation.refiners import OnnxGMFlow
+    from model_export.evaluation.shards import load_benchmark
     from model_export.synth import synth_v1_config, write_shard
 
     size = json.loads((model_dir() / "manifest.json").read_text())["input_size"]
     write_shard((replace(synth_v1_config(), num_shapes=2, crop_size=size), 98, 0, 4, str(tmp_path), False))
-    batch = {k: v for k, v in ev.load_benchmark(tmp_path).items() if k != "_shards"}
-    refiner = ev.OnnxGMFlow(str(model_dir()), threads=1)
+    batch = {k: v for k, v in load_benchmark(tmp_path).items() if k != "_shards"}
+    refiner = OnnxGMFlow(str(model_dir()), threads=1)
     seen, _, _ = refiner.pipeline.iterate(refiner.prepared(batch), 4)
     noise = np.random.default_rng(0).integers(0, 256, size=batch["target"].shape, dtype=np.uint8)
     unseen, _, _ = refiner.pipeline.iterate(refiner.prepared(batch | {"target": noise}), 4)

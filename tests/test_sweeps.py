@@ -54,7 +54,7 @@ def noise_sets(tmp_path_factory, crop_size) -> list[Path]:
 
 
 def load(folder: Path) -> dict[str, np.ndarray]:
-    from model_export.evaluate import load_benchmark
+    from model_export.evaluation.shards import load_benchmark
 
     return load_benchmark(folder)
 

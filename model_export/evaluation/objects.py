@@ -1,0 +1,101 @@
+"""Where a benchmark's meshes and symmetries come from (procedural shapes rebuilt from their seed,
+or a BOP models folder), the catalog view of them that the pipeline renders from, and VSD."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+
+from model_export.evaluation.config import EvalConfig
+from service import metrics
+
+VSD_DELTA_M = 0.015  # BOP19's visibility tolerance
+
+
+class ProceduralObjects:
+    """Objects of synthetic sets: the mesh rebuilt from its seed (deterministic), no symmetries."""
+
+    def __init__(self, max_meshes: int = 64) -> None:
+        from model_export.shapes import ShapeCache  # noqa: PLC0415
+
+        self.shapes = ShapeCache(max_meshes)
+
+    def mesh(self, object_id: int) -> object:
+        return self.shapes.get(object_id)
+
+    def symmetries(self, object_id: int) -> list[np.ndarray]:
+        return [np.eye(4)]
+
+
+class CatalogObjects:
+    """Objects of BOP sets: the dataset's models folder, symmetries at bop_toolkit's step."""
+
+    def __init__(self, models_dir: str) -> None:
+        from service.catalog import ObjectCatalog  # noqa: PLC0415
+
+        self.catalog = ObjectCatalog(models_dir)
+
+    def mesh(self, object_id: int) -> object:
+        return self.catalog.get(str(object_id)).mesh
+
+    def symmetries(self, object_id: int) -> list[np.ndarray]:
+        return list(self.catalog.get(str(object_id)).symmetries)
+
+
+class BenchmarkObjects:
+    """The pipeline's catalog interface (``get(object_id)``) over a benchmark's objects: the mesh
+    from the object source, the crop points from the benchmark's samples."""
+
+    def __init__(self, objects: "ProceduralObjects | CatalogObjects") -> None:
+        self.objects = objects
+        self._models: dict[str, SimpleNamespace] = {}
+
+    def register(self, object_id: int, points: np.ndarray, diameter: float) -> str:
+        key = str(object_id)
+        if key not in self._models:
+            mesh = self.objects.mesh(object_id)
+            lo, hi = mesh.bounds
+            corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+            self._models[key] = SimpleNamespace(mesh=mesh, points=points, bbox_corners=corners,
+                                                info=SimpleNamespace(diameter=float(diameter)))
+        return key
+
+    def get(self, object_id: str) -> SimpleNamespace:
+        return self._models[object_id]
+
+
+class VsdScorer:
+    """VSD of poses against a sample's scene depth (BOP19: delta 15 mm, tau 0.05-0.5 d), from
+    depth renders of the object at the estimated and the true pose in the full image."""
+
+    def __init__(self, objects: ProceduralObjects | CatalogObjects, width: int, height: int) -> None:
+        from service.rendering import Renderer  # noqa: PLC0415
+
+        self.objects = objects
+        self.renderer = Renderer(width, height)
+
+    def _depth(self, object_id: int, pose: np.ndarray, K: np.ndarray) -> np.ndarray:
+        from service.rendering import SceneItem  # noqa: PLC0415
+
+        item = SceneItem(object_id, self.objects.mesh(object_id), pose)
+        return self.renderer.render([item], K, depth_only=True).depth
+
+    def errors(self, object_id: int, poses: list[np.ndarray], pose_gt: np.ndarray, K: np.ndarray,
+               scene_depth: np.ndarray, diameter: float) -> np.ndarray:
+        """(len(poses), len(BOP_VSD_TAUS)) VSD errors; ``scene_depth`` in metres (0 = none)."""
+        depth_gt = self._depth(object_id, pose_gt, K)
+        taus = [t * diameter for t in metrics.BOP_VSD_TAUS]
+        return np.array([metrics.vsd(self._depth(object_id, pose, K), depth_gt, scene_depth, VSD_DELTA_M, taus, K=K)
+                         for pose in poses])
+
+    def close(self) -> None:
+        self.renderer.close()
+
+
+def object_source(cfg: EvalConfig, data: dict[str, np.ndarray]) -> ProceduralObjects | CatalogObjects | None:
+    """Where meshes and symmetries come from: ``--meshes`` if given, procedural shapes for
+    synthetic sets, none for BOP sets without ``--meshes`` (no VSD then)."""
+    if cfg.meshes:
+        return CatalogObjects(cfg.meshes)
+    return None if "bop_obj_id" in data else ProceduralObjects()

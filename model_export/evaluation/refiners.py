@@ -1,0 +1,152 @@
+"""The refiners evaluation runs over a benchmark's batches (:class:`BatchRefiner`): the service's
+ONNX loop (one pass, or passes and polish on the full images), a checkpoint's PyTorch model,
+the classical baseline and the initial poses."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from model_export.evaluation.config import EvalConfig
+from model_export.evaluation.objects import BenchmarkObjects, CatalogObjects, ProceduralObjects
+from model_export.evaluation.shards import ShardArrays
+from service.pipeline import RefineTarget, prepare_rendered
+
+class BatchRefiner(Protocol):
+    def refine(self, batch: dict[str, np.ndarray], iterations: int) -> tuple[list[np.ndarray], np.ndarray]:
+        """Returns the poses after each of ``iterations`` steps, each (B, 4, 4), and scores (B,)."""
+
+
+class OnnxGMFlow:
+    """The service's ONNX loop on benchmark crops."""
+
+    def __init__(self, model_dir: str, threads: int, pose_readout: str = "") -> None:
+        from service.model import OnnxRefinerModel  # noqa: PLC0415
+        from service.pipeline import RefinementPipeline  # noqa: PLC0415
+
+        self.model = OnnxRefinerModel(model_dir, intra_op_threads=threads)
+        # Crops and renders come with the benchmark: no catalog or renderer needed.
+        self.pipeline = RefinementPipeline(self.model, catalog=None, renderers=None, pose_readout=pose_readout or None)
+
+    def object_id(self, batch: dict[str, np.ndarray], i: int) -> str:
+        return str(int(batch["shape_seed"][i]))
+
+    def prepared(self, batch: dict[str, np.ndarray]) -> list:
+        """The batch's stored crops and renders as the pipeline's per-request objects."""
+        return [prepare_rendered(RefineTarget(self.object_id(batch, i), batch["pose_init"][i].astype(np.float64)),
+                                 batch["K_crop"][i].astype(np.float64), batch["target"][i], batch["source"][i],
+                                 batch["source_depth"][i])
+                for i in range(len(batch["diameter"]))]
+
+    def refine(self, batch: dict[str, np.ndarray], iterations: int) -> tuple[list[np.ndarray], np.ndarray]:
+        results, _, _ = self.pipeline.iterate(self.prepared(batch), iterations, return_trace=True)
+        poses = [np.stack([r.trace[k] for r in results]) for k in range(iterations)]
+        return poses, np.array([r.score for r in results])
+
+
+class OnnxGMFlowPasses(OnnxGMFlow):
+    """The service's multi-pass refinement: pass 1 on the benchmark's crop and render (as
+    :class:`OnnxGMFlow`), then ``another_pass`` from the full image, then (``polish`` > 0) the
+    classical polish.  ``refine`` returns the pose after each pass (each of ``steps``
+    iterations) and after the polish instead of after each iteration."""
+
+    def __init__(self, model_dir: str, threads: int, steps: int, objects: "ProceduralObjects | CatalogObjects",
+                 polish: int = 0, pose_readout: str = "") -> None:
+        from service.rendering import RendererPool  # noqa: PLC0415
+
+        super().__init__(model_dir, threads, pose_readout)
+        self.steps = steps
+        self.polish_iterations = polish
+        self.pipeline.catalog = self.catalog = BenchmarkObjects(objects)
+        self.pipeline.renderers = RendererPool(self.model.spec.input_size, self.model.spec.input_size)
+        self.images = ShardArrays("--passes")
+
+    def attach(self, data: dict[str, np.ndarray]) -> None:
+        self.images.attach(data)
+
+    def object_id(self, batch: dict[str, np.ndarray], i: int) -> str:
+        return self.catalog.register(int(batch["shape_seed"][i]), batch["points"][i], batch["diameter"][i])
+
+    def refine(self, batch: dict[str, np.ndarray], iterations: int) -> tuple[list[np.ndarray], np.ndarray]:
+        """``iterations`` = the columns after the initial pose: the passes, then the polish."""
+        passes = iterations - (1 if self.polish_iterations else 0)
+        results, _, _ = self.pipeline.iterate(self.prepared(batch), self.steps)
+        per_pass = [np.stack([r.pose for r in results])]
+        for _ in range(1, passes):
+            for j, index in enumerate(batch["index"]):
+                results[j] = self.pipeline.another_pass(self.images[int(index)], batch["K"][j].astype(np.float64),
+                                                        [results[j]], self.steps)[0][0]
+            per_pass.append(np.stack([r.pose for r in results]))
+        if self.polish_iterations:
+            for j, index in enumerate(batch["index"]):
+                results[j] = self.pipeline.polish(self.images[int(index)], batch["K"][j].astype(np.float64),
+                                                  [results[j]], self.polish_iterations)[0]
+            per_pass.append(np.stack([r.pose for r in results]))
+        return per_pass, np.array([r.score for r in results])
+
+    def close(self) -> None:
+        self.pipeline.renderers.close()
+        self.pipeline.polish_renderers.close()
+
+
+class TorchGMFlow:
+    """The PyTorch model of a checkpoint (float32, eval mode); scores as the service computes them."""
+
+    def __init__(self, checkpoint: str, threads: int) -> None:
+        import torch  # noqa: PLC0415
+
+        from model_export.train import model_from_checkpoint  # noqa: PLC0415
+
+        torch.set_num_threads(threads)
+        self.torch = torch
+        self.model, _ = model_from_checkpoint(checkpoint)
+        self.stride = 8
+
+    def refine(self, batch: dict[str, np.ndarray], iterations: int) -> tuple[list[np.ndarray], np.ndarray]:
+        from service.pipeline import object_score  # noqa: PLC0415
+
+        t = self.torch
+        with t.no_grad():
+            image = lambda k: t.from_numpy(batch[k]).permute(0, 3, 1, 2).float()
+            out = self.model(image("target"), image("source"), t.from_numpy(batch["source_depth"]),
+                             t.from_numpy(batch["K_crop"]).float(), t.from_numpy(batch["pose_init"]).float(), iterations)
+        poses = [p.double().numpy() for p in out.poses]
+        last_flow = out.flows_inter[-1].numpy()
+        scores = []
+        for i in range(len(batch["diameter"])):
+            p = prepare_rendered(RefineTarget("", batch["pose_init"][i].astype(np.float64)),
+                                 batch["K_crop"][i].astype(np.float64), batch["target"][i], batch["source"][i],
+                                 batch["source_depth"][i])
+            scores.append(object_score(p, poses[-1][i], last_flow[i])[0])
+        return poses, np.array(scores)
+
+
+class InitialPoses:
+    def refine(self, batch: dict[str, np.ndarray], iterations: int) -> tuple[list[np.ndarray], np.ndarray]:
+        pose = batch["pose_init"].astype(np.float64)
+        return [pose] * iterations, np.zeros(len(pose))
+
+
+def make_refiner(cfg: EvalConfig, objects: "ProceduralObjects | CatalogObjects | None" = None) -> BatchRefiner:
+    if cfg.full_image_passes and (cfg.method != "gmflow" or cfg.backend != "onnx"):
+        raise ValueError("--passes and --polish apply to --method gmflow --backend onnx (the service's loop) only")
+    if cfg.pose_readout and (cfg.method != "gmflow" or cfg.backend != "onnx"):
+        raise ValueError("--pose-readout applies to --method gmflow --backend onnx (the service's loop) only")
+    if cfg.method == "init":
+        return InitialPoses()
+    if cfg.method == "classical":
+        from model_export.classical import ShardClassicalRefiner  # noqa: PLC0415
+
+        return ShardClassicalRefiner()
+    if cfg.backend == "onnx" and cfg.full_image_passes:
+        if objects is None:
+            raise ValueError("--passes and --polish render the objects again: a BOP set needs --meshes "
+                             "(its models folder)")
+        return OnnxGMFlowPasses(cfg.model, cfg.threads, cfg.default_iterations, objects, cfg.polish, cfg.pose_readout)
+    if cfg.backend == "onnx":
+        return OnnxGMFlow(cfg.model, cfg.threads, cfg.pose_readout)
+    if cfg.backend == "torch":
+        return TorchGMFlow(cfg.checkpoint or str(Path(cfg.model) / "checkpoint.pt"), cfg.threads)
+    raise ValueError(f"unknown backend {cfg.backend!r}")
