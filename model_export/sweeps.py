@@ -316,8 +316,9 @@ def fingerprint(cfg: EvalConfig, spec: MethodSpec) -> str:
 
 
 ERROR_FIELDS = ("add", "rot_deg", "mssd", "mspd", "score", "diameter", "visib", "object_id", "poses")
-OPTIONAL_ERROR_FIELDS = ("vsd", "symmetric", "translation_err", "add_true_depth")  # None: no scene depth /
-# symmetries, or a cache written before the error budget existed
+OPTIONAL_ERROR_FIELDS = ("vsd", "symmetric", "translation_err", "add_true_depth", "flagged_symmetric",
+                         "appearance")  # None: no scene depth / symmetries / per-sample flags or appearance
+# classes in the set, or a cache written before the error budget existed
 
 
 def evaluate_cached(spec: MethodSpec, data: Path, iterations: Sequence[int], default_iterations: int,

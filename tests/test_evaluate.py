@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from model_export.evaluation.config import EvalConfig
-from model_export.evaluation.loop import with_true_depth
+from model_export.evaluation.loop import SampleErrors, with_true_depth
 from model_export.evaluation.objects import ProceduralObjects, VsdScorer
-from model_export.evaluation.report import evaluate
-from model_export.evaluation.shards import ShardArrays, load_benchmark, shard_symmetries
+from model_export.evaluation.report import WORSE_MARGIN_D, evaluate, markdown, summarize
+from model_export.evaluation.shards import APPEARANCE_CLASSES, ShardArrays, load_benchmark, shard_symmetries
 from model_export.synth import SCENE_DEPTH_KEY, decode_scene_depth, synth_v1_config, write_shard
 from service import metrics
 from service.geometry import make_pose
@@ -89,9 +89,13 @@ def test_evaluate_the_shipped_model_improves_vsd_on_average(tiny_set, tmp_path):
     cfg = EvalConfig(data=str(tiny_set), model=str(model_dir()), iterations=(1, 4), default_iterations=4,
                         out=str(tmp_path))
     report = evaluate(cfg, progress=False)
-    errors = np.load(tmp_path / "errors.npz")["vsd"]
-    assert errors[:, 1].mean() < errors[:, 0].mean()  # refined poses (N = 4) against the initial ones
+    errors = np.load(tmp_path / "errors.npz")
+    assert errors["vsd"][:, 1].mean() < errors["vsd"][:, 0].mean()  # refined poses (N = 4) against the initial ones
     assert report["bop"]["N=4"]["AR_VSD"] >= report["bop"]["init"]["AR_VSD"]
+    for column, k in (("N=1", 1), ("N=4", 4)):  # errors.npz: the initial pose, then one per iteration
+        worse = errors["add"][:, k] > errors["add"][:, 0] + WORSE_MARGIN_D * errors["diameter"]
+        assert report["worse_than_initial_pct"]["all"][column] == pytest.approx(100 * worse.mean(), abs=0.01)
+    assert "add_metric" not in report and not any("appearance" in row for row in report["add_recall_pct"])
 
 
 def test_a_set_without_scene_depth_reports_why_vsd_is_missing(tmp_path):
@@ -186,3 +190,65 @@ def test_passes_need_the_onnx_gmflow_refiner(tiny_set, tmp_path):
     with pytest.raises(ValueError, match="--polish"):
         evaluate(EvalConfig(data=str(tiny_set), method="classical", iterations=(1,), default_iterations=1,
                                   polish=1, out=str(tmp_path)), progress=False)
+
+
+def _errors(add_over_d: list[list[float]], visib: list[float], **fields) -> SampleErrors:
+    """Per-sample errors of one refiner with ADD given in diameters (d = 0.1 m), columns init, N=1, N=2."""
+    add = 0.1 * np.array(add_over_d)
+    n = len(add)
+    return SampleErrors(add=add, rot_deg=np.zeros_like(add), mssd=np.zeros((n, 2)), mspd=np.zeros((n, 2)),
+                        score=np.zeros(n), diameter=np.full(n, 0.1), visib=np.array(visib),
+                        object_id=np.arange(n), poses=np.tile(np.eye(4), (n, 1, 1)), **fields)
+
+
+def test_the_summary_counts_the_refinements_that_end_worse_than_they_started():
+    """Worse = ADD(-S) above the initial pose's by more than 0.01 d, per visibility bin and column."""
+    cfg = EvalConfig(method="init", iterations=(1, 2), default_iterations=2)
+    err = _errors([[0.20, 0.25, 0.05],   # worse after one step, better after two
+                   [0.20, 0.205, 0.208],  # within 0.01 d of the start: not worse
+                   [0.05, 0.30, 0.40],   # worse at both
+                   [0.30, 0.10, 0.50]], visib=[0.9, 0.9, 0.5, 0.1])
+    worse = summarize(err, cfg)["worse_than_initial_pct"]
+    assert worse["all"] == {"N=1": 50.0, "N=2": 50.0, "count": 4}
+    assert worse["visib>=0.7"] == {"N=1": 50.0, "N=2": 0.0, "count": 2}
+    assert worse["visib 0.4-0.7"] == {"N=1": 100.0, "N=2": 100.0, "count": 1}
+    assert worse["visib<0.4"] == {"N=1": 0.0, "N=2": 100.0, "count": 1}
+    assert "| worse than initial (ADD > +0.01 d, %) all |  | 50.0 | 50.0 | 4 |" in markdown(summarize(err, cfg))
+
+
+def test_appearance_classes_get_their_own_recall_rows_with_counts():
+    cfg = EvalConfig(method="init", iterations=(1, 2), default_iterations=2)
+    textured, flat = APPEARANCE_CLASSES.index("textured"), APPEARANCE_CLASSES.index("flat")
+    err = _errors([[0.2, 0.05, 0.05], [0.2, 0.05, 0.30], [0.2, 0.30, 0.30]], visib=[0.9, 0.9, 0.9],
+                  appearance=np.array([textured, textured, flat]))
+    report = summarize(err, cfg)
+    table = report["add_recall_pct"]
+    assert table["ADD-0.1d appearance textured"] == {"init": 0.0, "N=1": 100.0, "N=2": 50.0, "count": 2}
+    assert table["ADD-0.1d appearance flat"] == {"init": 0.0, "N=1": 0.0, "N=2": 0.0, "count": 1}
+    assert table["ADD-0.1d appearance weak"]["count"] == 0
+    assert report["worse_than_initial_pct"]["appearance flat"] == {"N=1": 100.0, "N=2": 100.0, "count": 1}
+    # marginal: the visibility rows still cover every sample
+    assert table["ADD-0.1d all"]["count"] == table["ADD-0.1d visib>=0.7"]["count"] == 3
+    assert "| ADD-0.1d appearance textured | 0.0 | 100.0 | 50.0 | 2 |" in markdown(report)
+
+
+def test_samples_a_set_flags_symmetric_are_scored_with_adds(tiny_set, tmp_path):
+    """A set with per-sample ``symmetric`` and ``appearance_class`` keys: the flagged samples get
+    ADD-S, the others ADD, and the report says ADD(-S); its appearance rows count the samples."""
+    folder = tmp_path / "flagged"
+    folder.mkdir()
+    flagged = np.array([True, False, True, False])
+    appearance = np.array([0, 2, 2, 1], dtype=np.int8)
+    with np.load(tiny_set / "shard_00000.npz") as shard:
+        np.savez(folder / "shard_00000.npz", **dict(shard), symmetric=flagged, appearance_class=appearance)
+    report = evaluate(EvalConfig(data=str(folder), method="init", iterations=(1,), default_iterations=1,
+                                 out=str(tmp_path / "out")), progress=False)
+    data = load_benchmark(folder)
+    p0, gt, pts = (data[k].astype(np.float64) for k in ("pose_init", "pose_gt", "points"))
+    expected = [metrics.adds(*a) if s else metrics.add(*a) for s, a in zip(flagged, zip(p0, gt, pts))]
+    np.testing.assert_allclose(np.load(tmp_path / "out" / "errors.npz")["add"][:, 0], expected)
+    assert metrics.adds(p0[0], gt[0], pts[0]) < metrics.add(p0[0], gt[0], pts[0])  # ADD-S did change something
+    assert report["add_metric"] == "ADD(-S)" and report["symmetric_samples"] == 2
+    assert [report["add_recall_pct"][f"ADD-0.1d appearance {c}"]["count"] for c in APPEARANCE_CLASSES] == [1, 1, 2]
+    text = (tmp_path / "out" / "report.md").read_text()
+    assert "| ADD(-S)-0.1d all |" in text and "| ADD(-S)-0.1d appearance flat |" in text

@@ -16,6 +16,7 @@ from model_export.synth import SCENE_DEPTH_KEY, decode_scene_depth
 from service import metrics
 from service.geometry import rotation_angle_deg
 
+
 @dataclass
 class SampleErrors:
     """Per-sample errors; index 0 of ``add`` is the initial pose, then one per iteration."""
@@ -35,6 +36,8 @@ class SampleErrors:
     vsd_note: str = ""  # why VSD is missing, when it is
     translation_err: np.ndarray | None = None  # (S, 1 + N_max, 3) metres: t - t_gt in the camera frame
     add_true_depth: np.ndarray | None = None  # (S, 1 + N_max) metres: ADD(-S) of with_true_depth(pose, gt)
+    flagged_symmetric: np.ndarray | None = None  # (S,) bool: the set's own "symmetric" key; None = it has none
+    appearance: np.ndarray | None = None  # (S,) int: index into APPEARANCE_CLASSES; None = the set has none
 
 
 def with_true_depth(pose: np.ndarray, pose_gt: np.ndarray) -> np.ndarray:
@@ -64,6 +67,8 @@ def run(cfg: EvalConfig, progress: bool = True) -> SampleErrors:
     scores = np.zeros(n)
     final = np.zeros((n, 4, 4))
     symmetric = np.zeros(n, dtype=bool)
+    # sets that flag symmetric samples themselves (their objects are not in a catalog) get ADD-S there
+    flagged = data["symmetric"].astype(bool) if "symmetric" in data else None
     seconds = 0.0
     default_index = cfg.columns()[cfg.default_column]
     vsd_scorer, vsd, vsd_note, scene_depth = None, None, "", ShardArrays("VSD", SCENE_DEPTH_KEY)
@@ -93,7 +98,7 @@ def run(cfg: EvalConfig, progress: bool = True) -> SampleErrors:
                 syms = objects.symmetries(object_id)
             else:
                 syms = shard_symmetries(data["symmetries"][i]) if "symmetries" in data else [np.eye(4)]
-            symmetric[i] = len(syms) > 1
+            symmetric[i] = len(syms) > 1 or (flagged is not None and flagged[i])
             trail = [batch["pose_init"][j].astype(np.float64)] + [p[j] for p in poses]
             for k, pose in enumerate(trail):
                 add[i, k] = metrics.add_or_adds(pose, gt, pts, symmetric[i])
@@ -113,4 +118,5 @@ def run(cfg: EvalConfig, progress: bool = True) -> SampleErrors:
             owner.close()
     return SampleErrors(add, rot, mssd, mspd, scores, data["diameter"].astype(np.float64),
                         data["visib_fract"].astype(np.float64), data["shape_seed"], seconds / max(n, 1), final,
-                        vsd, symmetric, vsd_note, trans, add_true_depth)
+                        vsd, symmetric, vsd_note, trans, add_true_depth, flagged,
+                        data["appearance_class"].astype(int) if "appearance_class" in data else None)

@@ -11,9 +11,11 @@ import numpy as np
 
 from model_export.evaluation.config import EvalConfig, pose_readout_of
 from model_export.evaluation.loop import SampleErrors, run
+from model_export.evaluation.shards import APPEARANCE_CLASSES
 from service import metrics
 
 VISIBILITY_BINS = (("visib>=0.7", 0.7, 1.01), ("visib 0.4-0.7", 0.4, 0.7), ("visib<0.4", 0.0, 0.4))
+WORSE_MARGIN_D = 0.01  # a refinement ends worse than it started: ADD(-S) above the initial one's by more than this, in d
 
 
 def visibility_masks(visib_fract: np.ndarray) -> dict[str, np.ndarray]:
@@ -21,6 +23,24 @@ def visibility_masks(visib_fract: np.ndarray) -> dict[str, np.ndarray]:
     masks = {"all": np.ones(len(visib_fract), bool)}
     masks.update({name: (visib_fract >= lo) & (visib_fract < hi) for name, lo, hi in VISIBILITY_BINS})
     return masks
+
+
+def sample_groups(err: SampleErrors) -> dict[str, np.ndarray]:
+    """The groups the report breaks recall down by: :func:`visibility_masks`, then (sets that
+    store ``appearance_class``) one mask per appearance class, marginal (not crossed with visibility)."""
+    groups = visibility_masks(err.visib)
+    if err.appearance is not None:
+        groups.update({f"appearance {name}": err.appearance == c for c, name in enumerate(APPEARANCE_CLASSES)})
+    return groups
+
+
+def worse_than_initial(err: SampleErrors, columns: dict[str, int], groups: dict[str, np.ndarray]) -> dict:
+    """Per group, the share (%) of refinements whose returned pose is worse than the initial one
+    (ADD(-S) above it by more than WORSE_MARGIN_D diameters), at every column after the initial pose."""
+    worse = err.add > err.add[:, :1] + WORSE_MARGIN_D * err.diameter[:, None]  # (S, 1 + N_max)
+    return {name: {col: round(100 * float(worse[sel, k].mean()), 2) if sel.any() else float("nan")
+                   for col, k in columns.items() if k > 0} | {"count": int(sel.sum())}
+            for name, sel in groups.items()}
 
 
 def auroc(scores: np.ndarray, positive: np.ndarray) -> float:
@@ -37,9 +57,10 @@ def auroc(scores: np.ndarray, positive: np.ndarray) -> float:
 def summarize(err: SampleErrors, cfg: EvalConfig) -> dict:
     columns = cfg.columns()
     bins = visibility_masks(err.visib)
+    groups = sample_groups(err)
     table: dict[str, dict] = {}
     for thr in (0.05, 0.1):
-        for bin_name, sel in bins.items():
+        for bin_name, sel in groups.items():
             row = {}
             for col, k in columns.items():
                 hits = err.add[sel, k] < thr * err.diameter[sel]
@@ -64,17 +85,22 @@ def summarize(err: SampleErrors, cfg: EvalConfig) -> dict:
                                                 for t in range(err.vsd.shape[2])]))
             ar["AR"] = float(np.mean([ar["AR_VSD"], ar["AR_MSSD"], ar["AR_MSPD"]]))
         bop[label] = {k: round(v, 2) for k, v in ar.items()}
+    # sets that flag their symmetric samples say so: every ADD figure is ADD-S on those
+    add_metric = {} if err.flagged_symmetric is None else {"add_metric": "ADD(-S)"}
     return {
         "name": cfg.name or f"{cfg.method}" + (f"/{cfg.backend}" if cfg.method == "gmflow" else "")
         + (f" ({readout} readout)" if (readout := pose_readout_of(cfg)) not in ("", "head") else ""),
         "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
         "samples": int(len(err.diameter)),
         "objects": int(len(np.unique(err.object_id))),
+        **add_metric,
         "add_recall_pct": table,
         "add01_recall_per_object_mean_pct": per_object,
         "median_rotation_error_deg": {col: round(float(np.median(err.rot_deg[:, k])), 3) for col, k in columns.items()},
         "median_add_over_diameter": {col: round(float(np.median(err.add[:, k] / err.diameter)), 4)
                                      for col, k in columns.items()},
+        "worse_than_initial_pct": worse_than_initial(err, columns, groups),
+        "worse_margin_d": WORSE_MARGIN_D,
         "error_budget": error_budget(err, columns, bins),
         "bop": bop,
         "bop_note": "AR = mean(AR_VSD, AR_MSSD, AR_MSPD)" if err.vsd is not None else (err.vsd_note or "no VSD"),
@@ -115,25 +141,30 @@ def error_budget(err: SampleErrors, columns: dict[str, int], bins: dict[str, np.
 
 def markdown(report: dict) -> str:
     cols = list(next(iter(report["add_recall_pct"].values())).keys())
+    add = report.get("add_metric", "ADD")
     lines = [f"# Evaluation: {report['name']} on {Path(report['config']['data']).name}", "",
              f"{report['samples']} samples, {report['objects']} objects. Command: `{report.get('command', '')}`", "",
              "| metric | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
     for metric, row in report["add_recall_pct"].items():
-        lines.append(f"| {metric} | " + " | ".join(str(row[c]) for c in cols) + " |")
+        lines.append(f"| {metric.replace('ADD', add, 1)} | " + " | ".join(str(row[c]) for c in cols) + " |")
     po = report["add01_recall_per_object_mean_pct"]
-    lines.append("| ADD-0.1d mean over objects | " + " | ".join(str(po.get(c, "")) for c in cols) + " |")
+    lines.append(f"| {add}-0.1d mean over objects | " + " | ".join(str(po.get(c, "")) for c in cols) + " |")
     rot = report["median_rotation_error_deg"]
     lines.append("| median rotation error (deg) | " + " | ".join(str(rot.get(c, "")) for c in cols) + " |")
+    margin = report.get("worse_margin_d", WORSE_MARGIN_D)
+    for group, row in report.get("worse_than_initial_pct", {}).items():
+        lines.append(f"| worse than initial ({add} > +{margin} d, %) {group} | "
+                     + " | ".join(str(row.get(c, "")) for c in cols) + " |")
     budget = report.get("error_budget") or {}
     if budget:
         trans = budget["median_translation_error_over_diameter"]
         lines.append("| median \\|Δx\\| / \\|Δy\\| / \\|Δz\\| (d) | " + " | ".join(
             " / ".join(f"{trans[c][a]:.3f}" for a in "xyz") if c in trans else "" for c in cols) + " |")
         fails, deep = budget["failures"], budget["failures_with_depth_error_over_0.1d"]
-        lines.append("| ADD-0.1d failures (\\|Δz\\| ≥ 0.1 d among them) | " + " | ".join(
+        lines.append(f"| {add}-0.1d failures (\\|Δz\\| ≥ 0.1 d among them) | " + " | ".join(
             f"{fails[c]} ({deep[c]})" if c in fails else "" for c in cols) + " |")
         for metric, row in budget["add_recall_with_true_depth_pct"].items():
-            lines.append(f"| {metric}, true depth | " + " | ".join(str(row[c]) for c in cols) + " |")
+            lines.append(f"| {metric.replace('ADD', add, 1)}, true depth | " + " | ".join(str(row[c]) for c in cols) + " |")
     bop = "; ".join(f"{k}: " + ", ".join(f"{m} {v}" for m, v in row.items()) for k, row in report["bop"].items())
     lines += ["", f"BOP ({report['bop_note']}; {report['symmetric_samples']} samples of symmetric objects "
               f"scored with ADD-S): {bop}",
