@@ -39,11 +39,11 @@ for passes in 1 2 3; do
     "$PY" -m model_export.evaluate --model "$MODEL" --data data/synth-v1 --threads 2 --passes "$passes" --polish 2 \
         --pose-readout head --out "$MODEL/eval-synth-v1-$name"
 done
-"$PY" scripts/polish_variants.py --model "$MODEL" --passes 1 --variants '[{}, {"dis_preset": 1}]' \
+"$PY" -m research.probes.polish_variants --model "$MODEL" --passes 1 --variants '[{}, {"dis_preset": 1}]' \
     > docs/results/polish_variants_pass1.txt
-"$PY" scripts/polish_variants.py --model "$MODEL" --passes 3 --max-visib 0.7 --variants '[{}, {"min_alignment": 0.3}]' \
+"$PY" -m research.probes.polish_variants --model "$MODEL" --passes 3 --max-visib 0.7 --variants '[{}, {"min_alignment": 0.3}]' \
     > docs/results/polish_variants_pass3_occluded.txt
-"$PY" scripts/polish_variants.py --model "$MODEL" --passes 3 --max-visib 0.4 \
+"$PY" -m research.probes.polish_variants --model "$MODEL" --passes 3 --max-visib 0.4 \
     --variants '[{}, {"min_alignment": -1.0, "alignment_tolerance": 2.0}]' \
     > docs/results/polish_variants_pass3_below04_unguarded.txt
 # the Performance tables are the head readout's; --readouts adds what the aligned one costs

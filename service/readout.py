@@ -9,7 +9,7 @@ a second estimate of the same pose.  ``flow_pnp`` reports that fit, seeded with 
 pose, from the second step on (after one step the flow is too coarse: 22.0 against 26.8 % at
 N = 1), and falls back to the head's pose when the fit fails.  The head's pose still drives the
 loop (the next step's query flow), as in training: feeding the fit back measured worse
-(`scripts/flow_pnp_probe.py`).  The model's manifest names its readout (``pose_readout``).
+(`research/probes/flow_pnp_probe.py`).  The model's manifest names its readout (``pose_readout``).
 
 Where the object is partly hidden, the hidden cells' flow is the GMC's guess, consistent
 enough with a rigid motion for RANSAC to keep it, but biased, so the fit inherits the head's

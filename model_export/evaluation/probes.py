@@ -1,4 +1,4 @@
-"""What the probe scripts under ``scripts/`` share: their flags and their recall table."""
+"""What the probe scripts under ``research/probes/`` share: their flags and their recall table."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 from model_export.evaluation.report import visibility_masks
 
 def probe_parser(doc: str) -> argparse.ArgumentParser:
-    """The flags every ``scripts/*_probe.py`` shares (model, benchmark shards, N, first samples
+    """The flags every ``research/probes/*_probe.py`` shares (model, benchmark shards, N, first samples
     only, ORT threads); the description is the first line of ``doc``."""
     parser = argparse.ArgumentParser(description=doc.splitlines()[0])
     parser.add_argument("--model", required=True)

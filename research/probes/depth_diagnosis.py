@@ -12,7 +12,7 @@
    flow holds, the fit would be better in depth; if their depth errors move together, the
    flow itself is where the precision is lost.
 
-    .venv/bin/python scripts/depth_diagnosis.py --model models/gmflow-small --data data/synth-v1 --limit 200
+    .venv/bin/python -m research.probes.depth_diagnosis --model models/gmflow-small --data data/synth-v1 --limit 200
 """
 
 from __future__ import annotations

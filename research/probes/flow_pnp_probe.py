@@ -6,7 +6,7 @@ Prints ADD-0.1d recall by visibility bin after each step for the head's pose, th
 inlier share reaches a threshold (else the head's), and, with ``--loop``, the same with the
 fit fed back as the pose that induces the next step's query flow:
 
-``.venv/bin/python scripts/flow_pnp_probe.py --model models/gmflow-small-256 --data data/synth-v1-256 --loop``
+``.venv/bin/python -m research.probes.flow_pnp_probe --model models/gmflow-small-256 --data data/synth-v1-256 --loop``
 """
 
 from __future__ import annotations

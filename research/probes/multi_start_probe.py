@@ -14,7 +14,7 @@ projects outside the image is skipped; a sample whose initial pose does is count
 Needs shards with full images (``gmflow synth --split synth-v1``; another ``--seed`` for scenes
 that are not the benchmark's):
 
-``.venv/bin/python scripts/multi_start_probe.py --model models/gmflow-small-256 --data data/held-v1-256``
+``.venv/bin/python -m research.probes.multi_start_probe --model models/gmflow-small-256 --data data/held-v1-256``
 """
 
 from __future__ import annotations

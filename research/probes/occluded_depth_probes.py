@@ -15,8 +15,8 @@
 Both start from the service's passes (``another_pass``) with the shipped model, and print
 ADD-0.1d recall by visibility bin and the median |log depth error|.
 
-    .venv/bin/python scripts/occluded_depth_probes.py --probe hypotheses
-    .venv/bin/python scripts/occluded_depth_probes.py --probe translation
+    .venv/bin/python -m research.probes.occluded_depth_probes --probe hypotheses
+    .venv/bin/python -m research.probes.occluded_depth_probes --probe translation
 """
 
 from __future__ import annotations

@@ -1,13 +1,13 @@
 """Where the aligned readout still fails below 0.4 visible: how far off, and how many cells seen.
 
-Reads the network outputs ``scripts/photometric_depth_probe.py --cache`` wrote (the head's pose,
+Reads the network outputs ``python -m research.probes.photometric_depth_probe --cache`` wrote (the head's pose,
 the last f_inter and the gated fit after N steps), aligns the fit as the service does (the
 guards included) and, for the samples below 0.4 visible, prints how the alignment ended (run,
 refused by a guard, too few pixels) and, for the failures (ADD(-S) >= 0.1 d), their rotation
 and depth errors (and the initial rotation error) and their confirmed cells, against those of
 the successes.
 
-``.venv/bin/python scripts/occluded_failures_probe.py --model models/gmflow-small-256 --data data/held-occ-256 --cache /tmp/pd-occ.npz``
+``.venv/bin/python -m research.probes.occluded_failures_probe --model models/gmflow-small-256 --data data/held-occ-256 --cache /tmp/pd-occ.npz``
 """
 
 from __future__ import annotations

@@ -18,7 +18,7 @@ service's loop (the head drives it) this scores ADD(-S)-0.1d recall by visibilit
 The network runs once per sample; its outputs are cached (``--cache``) so variants rerun in
 seconds.  Settings are chosen on shards the model never trained on, then confirmed on synth-v1:
 
-``.venv/bin/python scripts/photometric_depth_probe.py --model models/gmflow-small-256 --data data/train-occluded-256b --limit 200 --cache /tmp/pd-occ.npz``
+``.venv/bin/python -m research.probes.photometric_depth_probe --model models/gmflow-small-256 --data data/train-occluded-256b --limit 200 --cache /tmp/pd-occ.npz``
 """
 
 from __future__ import annotations

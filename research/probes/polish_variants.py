@@ -6,8 +6,8 @@ polishes the same poses for two iterations, through the classical baseline's sha
 Prints ADD-0.1d recall by visibility bin after one and after two polish iterations, and the
 time per sample.
 
-    .venv/bin/python scripts/polish_variants.py --passes 1 --variants '[{}, {"dis_preset": 1}]'
-    .venv/bin/python scripts/polish_variants.py --passes 3 --max-visib 0.7 --variants '[{}, {"min_alignment": 0.3}]'
+    .venv/bin/python -m research.probes.polish_variants --passes 1 --variants '[{}, {"dis_preset": 1}]'
+    .venv/bin/python -m research.probes.polish_variants --passes 3 --max-visib 0.7 --variants '[{}, {"min_alignment": 0.3}]'
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Time pyrender's offscreen platforms on this machine (issue 2): python scripts/render_platforms.py
+"""Time pyrender's offscreen platforms on this machine (issue 2): python -m research.probes.render_platforms
 
 Runs one child process per platform (PYOPENGL_PLATFORM must be set before OpenGL is imported)
 and prints the median render time of a demo object at 128x128 and 256x256, plus the depth

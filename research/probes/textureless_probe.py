@@ -7,7 +7,7 @@ cell and the alignment has almost nothing to pull on.  This probe measures what 
 the result, against the pose head's readout on the same scenes (same renders, same network
 outputs), and against the textured originals.
 
-    .venv/bin/python scripts/textureless_probe.py --model models/gmflow-small --scenes 60
+    .venv/bin/python -m research.probes.textureless_probe --model models/gmflow-small --scenes 60
 
 Prints ADD-0.1d recall and the median ADD/d per readout, for textured and textureless copies
 of the same scenes (same poses, lighting, background and initial poses).
