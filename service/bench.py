@@ -17,8 +17,9 @@ demo objects):
   and resident memory (``VmRSS`` sampled during the run, ``VmHWM``) of the server process,
   and the load tester's own CPU, since both share the machine's cores.
 
-``pipeline`` is :mod:`model_export.bench` (ONNX Runtime vs PyTorch eager per stage; needs
-the ``train`` extra for torch).
+``pipeline`` (ONNX Runtime vs PyTorch eager per stage) comes with the ``train`` extra, which
+registers it under the ``gmflow.bench`` entry-point group (:mod:`service.commands`); so may
+other benchmarks.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
 
+from service.commands import BENCH_GROUP, registered
 from service.loadtest import LoadSpec, RequestSet, generate_requests, open_channels, run_load
 
 SATURATION_GAIN = 1.10  # throughput must grow >= 10 % per concurrency step to count as growing
@@ -295,7 +297,7 @@ def format_report(result: dict) -> str:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    sub = p.add_subparsers(dest="bench", required=True, metavar="{service,pipeline}")
+    sub = p.add_subparsers(dest="bench", required=True)
     s = sub.add_parser("service", help="gRPC service: latency, throughput vs concurrency, stages, CPU and memory")
     s.add_argument("--target", default="", help="measure this running server instead of starting one")
     s.add_argument("--metrics-url", default="", help="its Prometheus endpoint (with --target), for the stage breakdown")
@@ -323,32 +325,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     m.add_argument("--sweep-duration", type=float, default=8.0, help="seconds per concurrency level")
     m.add_argument("--warmup", type=int, default=6, help="calls before measuring (renderers, caches, ORT arenas)")
     m.add_argument("--json", default="", help="write the results as JSON here")
-    pl = sub.add_parser("pipeline", help="pipeline stages: ONNX Runtime vs PyTorch eager, GFLOP/s (needs torch)")
-    try:  # model_export.bench imports torch only when it runs, so its flags are defined here without torch
-        from model_export.bench import add_arguments as add_pipeline_arguments  # noqa: PLC0415
-    except ImportError:  # a runtime-only install without the model_export package
-        pl.add_argument("rest", nargs=argparse.REMAINDER)
-    else:
-        add_pipeline_arguments(pl)
+    s.set_defaults(run_benchmark=run_service_bench)
+    for name, benchmark in registered(BENCH_GROUP).items():
+        benchmark.add_parser(sub, name).set_defaults(run_benchmark=benchmark.run)
 
 
 def run_bench(args: argparse.Namespace) -> int:
-    if args.bench == "pipeline":
-        return run_pipeline_bench(args)
-    return run_service_bench(args)
-
-
-def run_pipeline_bench(args: argparse.Namespace) -> int:
-    import importlib.util  # noqa: PLC0415
-
-    # find_spec, not import: the benchmark chooses torch's threading before importing it
-    if importlib.util.find_spec("torch") is None or importlib.util.find_spec("model_export") is None:
-        print("gmflow bench pipeline compares ONNX Runtime with PyTorch eager and needs torch: "
-              "install the training extra (pip install -e '.[train]')", file=sys.stderr)
-        return 2
-    from model_export.bench import run  # noqa: PLC0415
-
-    return int(run(args) or 0)
+    return int(args.run_benchmark(args) or 0)
 
 
 def run_service_bench(args: argparse.Namespace) -> int:

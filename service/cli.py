@@ -1,5 +1,6 @@
 """``gmflow`` command line: serve, refine, demo, loadtest, bench (serving side, no torch), and
-train / export / eval / synth (need the ``train`` extra)."""
+the commands that installed packages register (:mod:`service.commands`: train, export, eval,
+synth and bop come with the ``train`` extra)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,8 @@ import sys
 from pathlib import Path
 
 import numpy as np
+
+from service.commands import COMMANDS_GROUP, registered
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
@@ -107,20 +110,6 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return run_bench(args)
 
 
-def _delegate(module: str):
-    def run(args: argparse.Namespace) -> int:
-        import importlib  # noqa: PLC0415
-
-        try:
-            mod = importlib.import_module(module)
-        except ImportError as exc:
-            print(f"this command needs the training extra (pip install '.[train]'): {exc}", file=sys.stderr)
-            return 2
-        mod.main(args.rest)
-        return 0
-    return run
-
-
 def build_parser() -> argparse.ArgumentParser:
     from service.config import add_arguments  # noqa: PLC0415
 
@@ -178,18 +167,15 @@ def build_parser() -> argparse.ArgumentParser:
     add_bench(p)
     p.set_defaults(func=_cmd_bench)
 
-    for name, module in (("train", "model_export.train"), ("export", "model_export.export"),
-                         ("eval", "model_export.evaluate"), ("synth", "model_export.synth"), ("bop", "model_export.bop")):
-        p = sub.add_parser(name, help=f"{module} (training extra)", add_help=False)
-        p.add_argument("rest", nargs=argparse.REMAINDER)
-        p.set_defaults(func=_delegate(module))
+    for name, command in registered(COMMANDS_GROUP).items():
+        command.add_parser(sub, name).set_defaults(func=command.run)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     # argparse's REMAINDER does not take leading flags (`gmflow export --checkpoint x`): hand
-    # unknown arguments to the delegated training-side commands, refuse them elsewhere.
+    # unknown arguments to the commands that parse their own (a `rest` argument), refuse them elsewhere.
     args, unknown = parser.parse_known_args(argv)
     if unknown:
         if not hasattr(args, "rest"):
