@@ -10,8 +10,17 @@ import torch
 
 from model_export.synth import SHARD_KEYS
 
-# Keys some shard sets carry: BOP shards hold each object's symmetries (M, 4, 4) for the loss.
+# Keys some shard sets carry: BOP and generator-v2 shards hold each object's symmetries (M, 4, 4)
+# for the loss.  A dataset mixing sets with and without one fills it in where it is missing.
 OPTIONAL_KEYS = ("symmetries",)
+
+
+def optional_default(key: str, count: int, like: np.ndarray) -> np.ndarray:
+    """``count`` samples' value of optional ``key`` for a shard that lacks it, shaped like a
+    sample of ``like`` (another shard's column): no symmetry = the identity everywhere."""
+    if key == "symmetries":
+        return np.broadcast_to(np.eye(4, dtype=like.dtype), (count,) + like.shape[1:]).copy()
+    raise KeyError(f"no default for optional shard key {key!r}")
 
 
 def shard_folders(spec: str | Path) -> list[Path]:
@@ -48,20 +57,32 @@ class ShardDataset:
                 break
             try:
                 with np.load(path) as shard:
-                    if not self._chunks:
-                        self.keys += tuple(k for k in self.optional_keys if k in shard.files and k not in self.keys)
-                    missing = [k for k in self.keys if k not in shard.files]
+                    missing = [k for k in self.keys if k not in shard.files and k not in self.optional_keys]
                     if missing:
                         raise KeyError(f"{path} lacks {missing}, which the first shard read has")
-                    chunk = {k: shard[k] for k in self.keys}
+                    chunk = {k: shard[k] for k in self.keys if k in shard.files}
+                    chunk.update({k: shard[k] for k in self.optional_keys if k in shard.files and k not in chunk})
             except (OSError, ValueError, EOFError, zipfile.BadZipFile):  # half written by a writer that does not rename
                 continue
             if self.max_samples is not None:
                 chunk = {k: v[: self.max_samples - len(self)] for k, v in chunk.items()}
             self._loaded.add(str(path))
             self._chunks.append(chunk)
+            self._fill_optional_keys()
             self._starts = np.append(self._starts, self._starts[-1] + len(chunk["diameter"]))
         return len(self)
+
+    def _fill_optional_keys(self) -> None:
+        """Every chunk carries every optional key that any chunk has (the default where absent)."""
+        for key in self.optional_keys:
+            have = [c for c in self._chunks if key in c]
+            if not have:
+                continue
+            if key not in self.keys:
+                self.keys += (key,)
+            for chunk in self._chunks:
+                if key not in chunk:
+                    chunk[key] = optional_default(key, len(chunk["diameter"]), have[0][key])
 
     def __len__(self) -> int:
         return int(self._starts[-1])

@@ -35,8 +35,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from model_export.synth_v2 import IMAGE_SIZES, V2_KEYS, V2Config, V2SampleGenerator, occluded_v2_config, synth_v2_config
 from model_export.shapes import HELD_OUT_SHAPE_OFFSET, TRAIN_SHAPES, make_shape, mesh_diameter, sample_surface_points
-from service.geometry import compute_crop, euler_to_matrix, make_pose, warp_to_crop
+from model_export.sampling import (  # noqa: F401  (re-exported: the v1 generator's users import them from here)
+    SCENE_DEPTH_KEY, SCENE_DEPTH_UNIT_M, decode_scene_depth, encode_scene_depth, random_rotation, sample_initial_pose)
+from service.geometry import compute_crop, make_pose, warp_to_crop
 from service.rendering import FIXED_LIGHTING, Lighting, Renderer, SceneItem
 
 IMAGE_WIDTH, IMAGE_HEIGHT = 640, 480
@@ -96,32 +99,10 @@ def flat_benchmark_config() -> SynthConfig:
 SPLITS = {"train": (SynthConfig, 0, False), "train-occluded": (occluded_train_config, 1, False),
           "train-fine": (fine_train_config, 3, False), "train-flat": (flat_train_config, 4, False),
           "synth-v1": (synth_v1_config, 2024, True),
-          "synth-v1-flat": (flat_benchmark_config, 2025, True)}  # name -> (config builder, default seed, full image)
-
-
-def sample_initial_pose(pose_gt: np.ndarray, rng: np.random.Generator, cfg: SynthConfig) -> np.ndarray:
-    """Perturb the ground truth like SCFlow/CosyPose: Euler noise in the camera frame about the
-    object's centre (rejected beyond ``rot_noise_max_deg``), Gaussian translation noise."""
-    while True:
-        angles = rng.normal(scale=np.radians(cfg.rot_noise_deg), size=3)
-        r_noise = euler_to_matrix(angles)
-        angle = np.degrees(np.arccos(np.clip((np.trace(r_noise) - 1) / 2, -1, 1)))
-        if angle <= cfg.rot_noise_max_deg:
-            break
-    t = pose_gt[:3, 3] + rng.normal(scale=cfg.trans_noise_m)
-    t[2] = max(t[2], 0.1)
-    return make_pose(r_noise @ pose_gt[:3, :3], t)
-
-
-def random_rotation(rng: np.random.Generator) -> np.ndarray:
-    q = rng.normal(size=4)
-    q /= np.linalg.norm(q)
-    w, x, y, z = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+          "synth-v1-flat": (flat_benchmark_config, 2025, True),
+          # generator v2 (model_export.synth_v2): household-like objects with image textures, realistic scenes
+          "train-v2": (V2Config, 100, False), "train-v2-occluded": (occluded_v2_config, 101, False),
+          "synth-v2": (synth_v2_config, 2026, True)}  # name -> (config builder, default seed, full image)
 
 
 def random_background(rng: np.random.Generator, width: int, height: int) -> np.ndarray:
@@ -273,33 +254,30 @@ def _photometric_jitter(image: np.ndarray, rng: np.random.Generator) -> np.ndarr
 
 # ----------------------------------------------------------------------------- shards
 
-# Full-image sets (synth-v1, the sweep sets) also store the scene's depth, occluders included,
-# for VSD: uint16 in SCENE_DEPTH_UNIT_M (0.1 mm, up to 6.5 m; 0 = no surface, the background).
-SCENE_DEPTH_KEY = "scene_depth"
-SCENE_DEPTH_UNIT_M = 1e-4
 FULL_IMAGE_KEYS = ("image", SCENE_DEPTH_KEY)
-
-
-def encode_scene_depth(depth_m: np.ndarray) -> np.ndarray:
-    return np.clip(np.round(depth_m / SCENE_DEPTH_UNIT_M), 0, np.iinfo(np.uint16).max).astype(np.uint16)
-
-
-def decode_scene_depth(depth: np.ndarray) -> np.ndarray:
-    """Stored scene depth -> metres (float32, 0 = no surface)."""
-    return depth.astype(np.float32) * np.float32(SCENE_DEPTH_UNIT_M)
 
 
 SHARD_KEYS = ("target", "source", "source_depth", "K_crop", "K", "pose_init", "pose_gt", "points",
               "diameter", "visib_fract", "shape_seed")
 
 
-def write_shard(args: tuple[SynthConfig, int, int, int, str, bool]) -> str:
+def make_generator(cfg: SynthConfig | V2Config, seed: int, shard_index: int,
+                   full_image: bool) -> SampleGenerator | V2SampleGenerator:
+    """The generator of ``cfg``'s kind for one shard.  v2 full-image shards stack their camera
+    images, so each has one image size: every fourth shard 1280x720, the others 640x480."""
+    if isinstance(cfg, V2Config):
+        size = IMAGE_SIZES[int(shard_index % 4 == 3)] if full_image else None
+        return V2SampleGenerator(cfg, pool_seed=(seed, shard_index), image_size=size)
+    return SampleGenerator(cfg)
+
+
+def write_shard(args: tuple[SynthConfig | V2Config, int, int, int, str, bool]) -> str:
     cfg, seed, shard_index, size, out_dir, full_image = args
-    gen = SampleGenerator(cfg)
+    gen = make_generator(cfg, seed, shard_index, full_image)
     samples = [gen.generate(np.random.default_rng([seed, shard_index, i]), full_image=full_image)
                for i in range(size)]
     gen.close()
-    keys = SHARD_KEYS + (FULL_IMAGE_KEYS if full_image else ())
+    keys = SHARD_KEYS + (V2_KEYS if isinstance(cfg, V2Config) else ()) + (FULL_IMAGE_KEYS if full_image else ())
     path = Path(out_dir) / f"shard_{shard_index:05d}.npz"
     tmp = path.with_name(path.name + ".tmp")  # a trainer refreshing the folder never sees half a shard
     with open(tmp, "wb") as f:
@@ -335,7 +313,11 @@ def main(argv: list[str] | None = None) -> None:
                              "every scene; train-fine: initial poses as far off as after one pass; train-flat: train "
                              "with half the objects flat-coloured (textureless); synth-v1: the benchmark (held-out "
                              "shapes, full images and scene depth); synth-v1-flat: the benchmark's shapes, every "
-                             "object flat-coloured. Default: train")
+                             "object flat-coloured; train-v2: generator v2 (household-like shape families, image "
+                             "textures, support plane and wall or photo, 3D occluders and distractors, several lights, "
+                             "per-sample cameras, sensor noise); train-v2-occluded: v2 with occluders in every scene; "
+                             "synth-v2: the v2 benchmark (held-out objects, a held-out shape and texture family, "
+                             "held-out photos; full images and scene depth). Default: train")
     parser.add_argument("--num-samples", type=int, default=20000, help="default: 20000")
     parser.add_argument("--shard-size", type=int, default=250, help="samples per shard file (default: 250)")
     parser.add_argument("--workers", type=int, default=2, help="spawned render processes (default: 2)")

@@ -24,7 +24,7 @@ import numpy as np
 _CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
 
 
-def _import_pyrender() -> Any:
+def import_pyrender() -> Any:
     """Import pyrender with the headless platform chosen (done lazily, not at import time)."""
     os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
     import pyrender  # noqa: PLC0415
@@ -48,7 +48,7 @@ def _stable_context_id() -> int:
     return int(ctypes.cast(ctx, ctypes.c_void_p).value or 0)
 
 
-def _make_program_cache(pyrender: Any) -> Any:
+def make_program_cache(pyrender: Any) -> Any:
     from pyrender.shader_program import ShaderProgram, ShaderProgramCache  # noqa: PLC0415
 
     class StableKeyProgramCache(ShaderProgramCache):
@@ -113,12 +113,12 @@ class Renderer:
     """
 
     def __init__(self, width: int, height: int, max_meshes: int = 64) -> None:
-        self._pyrender = _import_pyrender()
+        self._pyrender = import_pyrender()
         pr = self._pyrender
         self.width, self.height = width, height
         self.max_meshes = max_meshes
         self._renderer = pr.OffscreenRenderer(width, height)
-        self._renderer._renderer._program_cache = _make_program_cache(pr)
+        self._renderer._renderer._program_cache = make_program_cache(pr)
         self._scene = pr.Scene(bg_color=(0.0, 0.0, 0.0, 0.0))
         self._camera = pr.IntrinsicsCamera(fx=1.0, fy=1.0, cx=0.0, cy=0.0, znear=0.01, zfar=20.0)
         self._scene.add(self._camera, pose=np.eye(4))
