@@ -1,4 +1,4 @@
-"""Why single-render refinement fails in depth, in three measurements (README, "Where the failures are").
+"""Why single-render refinement fails in depth, in three measurements (docs/accuracy.md, "Where the failures are").
 
 1. Calibration: regress the true log-depth correction log(z_gt / z_0) on the one the model
    made after N steps, log(z_N / z_0).  A slope far from 1 would be a bias that rescaling the

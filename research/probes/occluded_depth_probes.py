@@ -1,4 +1,4 @@
-"""Two test-time ideas for the depth error, measured on synth-v1 (README, "Against the goal").
+"""Two test-time ideas for the depth error, measured on synth-v1 (docs/model.md, "Against the goal").
 
 1. ``--probe hypotheses``: is the network's depth error noise that averaging removes?  At each
    render-and-refine pass after the first, refine K starts instead of one, in one batch, and

@@ -1,6 +1,6 @@
 """Probe for the ``flow_pnp_visible_aligned`` readout: align the readout's pose to the image.
 
-The failures at N = 4 are depth failures (README "error budget"): the network's 1/8-resolution
+The failures at N = 4 are depth failures (docs/accuracy.md, "Where the failures are"): the network's 1/8-resolution
 correlation reads the object's scale to about a pixel, and a depth error of 0.1 d is a 1-2 px
 scale error at the object's rim.  The render at the initial pose and its back-projected points
 give, for any candidate pose, where every rendered pixel lands in the target crop, and the

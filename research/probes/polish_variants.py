@@ -1,4 +1,4 @@
-"""Settings of the classical polish, compared on synth-v1 (README, "Polish": design choices).
+"""Settings of the classical polish, compared on synth-v1 (docs/accuracy.md, "Polish": design choices).
 
 GMFlow runs ``--passes`` passes of N = 4 (the service's loop, as ``gmflow eval --passes``);
 then each variant of :func:`service.classical.polish_config` (JSON overrides of its fields)
@@ -52,7 +52,7 @@ def main() -> None:
     args = parser.parse_args()
 
     data = load_benchmark(args.data, args.limit)
-    # from the head readout's poses, as the published variants were (README "Polish": the aligned
+    # from the head readout's poses, as the published variants were (docs/accuracy.md "Polish": the aligned
     # readout leaves the polish nothing to fix)
     gmflow = OnnxGMFlowPasses(args.model, args.threads, 4, ProceduralObjects(), pose_readout="head")
     gmflow.attach(data)
