@@ -1,6 +1,6 @@
 """``python -m model_export.figures``: the qualitative figure (the paper's Fig. 4 / Fig. 7).
 
-    python -m model_export.figures --model models/gmflow-small --out docs/results/qualitative.png
+    python -m model_export.figures --model models/gmflow-small --out docs/results/paper/qualitative.png
 
 Three ``synth-v1`` samples, one per row: a complete object (visible fraction >= 0.95, inside
 the image), an occluded one (visible fraction 0.3-0.6, inside the image) and a truncated one
@@ -324,7 +324,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m model_export.figures", description=__doc__.split("\n\n")[0])
     parser.add_argument("--model", default="models/gmflow-small", help="exported model folder")
     parser.add_argument("--data", default="data/synth-v1", help="benchmark shard folder")
-    parser.add_argument("--out", type=Path, default=Path("docs/results/qualitative.png"))
+    parser.add_argument("--out", type=Path, default=Path("docs/results/paper/qualitative.png"))
     parser.add_argument("--iterations", type=int, default=0, help="N (default: the model's)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--pick", action="append", default=[], metavar="KIND=INDEX",

@@ -1,6 +1,6 @@
 """``python -m model_export.sweeps``: the paper's robustness sweeps on sets anyone can regenerate.
 
-    python -m model_export.sweeps --model models/gmflow-small --out docs/results \\
+    python -m model_export.sweeps --model models/gmflow-small --out docs/results/paper \\
         --methods gmflow,classical,init [--extra-model NAME=DIR ...] [--samples-per-point 100]
 
 Three sweeps, each written as ``<out>/<sweep>.png`` (matplotlib), ``<out>/<sweep>.json`` (the
@@ -368,7 +368,7 @@ def binned_recall(add: np.ndarray, diameter: np.ndarray, bins: np.ndarray, num_b
 class SweepOptions:
     sets: Path = Path("data/sweeps")
     benchmark: Path = Path("data/synth-v1")
-    out: Path = Path("docs/results")
+    out: Path = Path("docs/results/paper")
     samples_per_point: int = 100
     crop_size: int = 128
     workers: int = 2
@@ -652,7 +652,7 @@ def table_runtime(bench: dict | None, reports: Sequence[dict]) -> str:
                       f"{bench['threads']} threads, {bench['cpu']}; medians and p90 of {bench['repeats']} runs):", "",
                   markdown_table(["stage", "ORT median", "ORT p90", "eager median", "eager p90"], stage_rows)]
     else:
-        lines += ["", "_GMFlow timings missing: run `gmflow bench pipeline --json docs/results/bench_pipeline.json`._"]
+        lines += ["", "_GMFlow timings missing: run `gmflow bench pipeline --json docs/results/bench/bench_pipeline.json`._"]
     return markdown_table(header, [cells]) + "\n" + "\n".join(lines)
 
 
@@ -722,7 +722,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m model_export.sweeps", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--model", default="models/gmflow-small", help="the GMFlow model folder (ONNX export)")
-    parser.add_argument("--out", type=Path, default=Path("docs/results"), help="plots, tables and reports")
+    parser.add_argument("--out", type=Path, default=Path("docs/results/paper"), help="plots, tables and reports")
     parser.add_argument("--methods", default="gmflow,classical,init", help="comma-separated: gmflow, classical, init")
     parser.add_argument("--extra-model", action="append", default=[], metavar="NAME=DIR",
                         help="another learned variant (e.g. 'no GMC (B0)=models/gmflow-small-nogmc'); repeatable")

@@ -40,21 +40,21 @@ for passes in 1 2 3; do
         --pose-readout head --out "$MODEL/eval-synth-v1-$name"
 done
 "$PY" -m research.probes.polish_variants --model "$MODEL" --passes 1 --variants '[{}, {"dis_preset": 1}]' \
-    > docs/results/polish_variants_pass1.txt
+    > docs/results/probes/polish_variants_pass1.txt
 "$PY" -m research.probes.polish_variants --model "$MODEL" --passes 3 --max-visib 0.7 --variants '[{}, {"min_alignment": 0.3}]' \
-    > docs/results/polish_variants_pass3_occluded.txt
+    > docs/results/probes/polish_variants_pass3_occluded.txt
 "$PY" -m research.probes.polish_variants --model "$MODEL" --passes 3 --max-visib 0.4 \
     --variants '[{}, {"min_alignment": -1.0, "alignment_tolerance": 2.0}]' \
-    > docs/results/polish_variants_pass3_below04_unguarded.txt
+    > docs/results/probes/polish_variants_pass3_below04_unguarded.txt
 # the Performance tables are the head readout's; --readouts adds what the aligned one costs
 "$PY" -m service.cli bench pipeline --model "$MODEL" --threads 2 --polish 1 2 --pose-readout head \
-    --readouts head flow_pnp_visible_aligned --json docs/results/bench_pipeline.json > docs/results/bench_pipeline.txt
+    --readouts head flow_pnp_visible_aligned --json docs/results/bench/bench_pipeline.json > docs/results/bench/bench_pipeline.txt
 # the sweeps read every model out with the pose head (the ablations ship the head's readout,
 # so the paper's ablations compare like for like; docs/results.md)
 "$PY" -m model_export.sweeps --model "$MODEL" --pose-readout head --sweeps iterations --methods gmflow,classical,init "${EXTRA[@]}" \
-    --classical-samples 270 --out docs/results --bench-json docs/results/bench_pipeline.json
+    --classical-samples 270 --out docs/results/paper --bench-json docs/results/bench/bench_pipeline.json
 "$PY" -m model_export.sweeps --model "$MODEL" --pose-readout head --sweeps occlusion,noise --methods gmflow,classical,init "${EXTRA[@]}" \
-    --samples-per-point 50 --classical-samples 270 --out docs/results --bench-json docs/results/bench_pipeline.json
-"$PY" -m model_export.figures --model "$MODEL" --out docs/results/qualitative.png
-"$PY" -m service.cli bench service --pose-readout head --json docs/results/bench_service.json \
-    > docs/results/bench_service.txt
+    --samples-per-point 50 --classical-samples 270 --out docs/results/paper --bench-json docs/results/bench/bench_pipeline.json
+"$PY" -m model_export.figures --model "$MODEL" --out docs/results/paper/qualitative.png
+"$PY" -m service.cli bench service --pose-readout head --json docs/results/bench/bench_service.json \
+    > docs/results/bench/bench_service.txt

@@ -186,7 +186,7 @@ def test_the_shipped_models_name_their_readout(name, readout):
     69.0 against the fit's 63.2 and the head's 59.3 % (models/gmflow-small-192/
     paired-visible-vs-aligned.md, paired-head-vs-visible.md); 128², the default, 63.7 against the
     head's 50.7 % (models/gmflow-small/paired-head-vs-aligned.md), for 17 % more end-to-end
-    latency (docs/results/bench_readouts_128.txt)."""
+    latency (docs/results/bench/bench_readouts_128.txt)."""
     assert OnnxRefinerModel(REPO_ROOT / "models" / name).spec.pose_readout == readout
 
 

@@ -1,7 +1,7 @@
 """Probe: refine from several starting poses and keep the result the score ranks highest.
 
 The < 0.4 visible failures of the aligned readout barely move from their start
-(``docs/results/occluded_failures_256.txt``: median rotation error 26.7 -> 23.0 deg), so a
+(``docs/results/probes/occluded_failures_256.txt``: median rotation error 26.7 -> 23.0 deg), so a
 local refinement from one start cannot fix them.  Here every sample is refined, through the
 service's own pipeline (crop, one render per start, N steps, the model's readout, the score),
 from its initial pose and from that pose turned by +-``--angle`` degrees about the camera's x
