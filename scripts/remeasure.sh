@@ -18,26 +18,28 @@ set -euo pipefail
 
 MODEL=${1:-models/gmflow-small}
 ABLATIONS=${2:-models/ablations}
+# the head readout's reports (superseded as the default's readout, cited by docs/accuracy.md)
+ARCHIVE=${ARCHIVE:-docs/results/archive/$(basename "$MODEL")}
 PY=${PY:-.venv/bin/python}
 EXTRA=(--extra-model "A0 +5k fine-tune (control)=$ABLATIONS/gmflow-small-control"
        --extra-model "B0 no GMC (+5k fine-tune)=$ABLATIONS/gmflow-small-nogmc"
        --extra-model "C0 no shape constraint (+5k fine-tune)=$ABLATIONS/gmflow-small-noshape")
 
 set -x
-# the manifest's readout (eval-synth-v1, eval-synth-v1-passes3) and the head's, under the names
-# the README cites: the passes and polish tables are the head readout's
+# the manifest's readout (eval-synth-v1, eval-synth-v1-passes3, beside the model) and the head's, under
+# the names docs/accuracy.md cites in $ARCHIVE: the passes and polish tables are the head readout's
 "$PY" -m model_export.evaluate --model "$MODEL" --data data/synth-v1 --threads 2
 "$PY" -m model_export.evaluate --model "$MODEL" --data data/synth-v1 --threads 2 --passes 3
 "$PY" -m model_export.evaluate --model "$MODEL" --data data/synth-v1 --threads 2 --passes 3 --polish 2 \
     --out "$MODEL/eval-synth-v1-passes3-polish2-aligned-readout"
 "$PY" -m model_export.evaluate --model "$MODEL" --data data/synth-v1 --threads 2 --pose-readout head \
-    --out "$MODEL/eval-synth-v1-head-readout"
+    --out "$ARCHIVE/eval-synth-v1-head-readout"
 "$PY" -m model_export.evaluate --model "$MODEL" --data data/synth-v1 --threads 2 --passes 4 --pose-readout head \
-    --out "$MODEL/eval-synth-v1-passes4"
+    --out "$ARCHIVE/eval-synth-v1-passes4"
 for passes in 1 2 3; do
     name=$([ "$passes" -gt 1 ] && echo "passes$passes-")polish2
     "$PY" -m model_export.evaluate --model "$MODEL" --data data/synth-v1 --threads 2 --passes "$passes" --polish 2 \
-        --pose-readout head --out "$MODEL/eval-synth-v1-$name"
+        --pose-readout head --out "$ARCHIVE/eval-synth-v1-$name"
 done
 "$PY" -m research.probes.polish_variants --model "$MODEL" --passes 1 --variants '[{}, {"dis_preset": 1}]' \
     > docs/results/probes/polish_variants_pass1.txt
