@@ -8,6 +8,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from model_export.evaluation.config import EvalConfig
+from model_export.evaluation.shards import shard_symmetries
 from service import metrics
 
 VSD_DELTA_M = 0.015  # BOP19's visibility tolerance
@@ -26,6 +27,24 @@ class ProceduralObjects:
 
     def symmetries(self, object_id: int) -> list[np.ndarray]:
         return [np.eye(4)]
+
+
+class GeneratedObjects:
+    """Objects of generator-v2 sets: the textured mesh and its symmetries rebuilt from the
+    object seed the shards store as ``shape_seed`` (``synth_v2.make_generated_object``)."""
+
+    def __init__(self, max_objects: int = 64) -> None:
+        from functools import lru_cache  # noqa: PLC0415
+
+        from model_export.synth_v2 import make_generated_object  # noqa: PLC0415
+
+        self._object = lru_cache(maxsize=max_objects)(make_generated_object)
+
+    def mesh(self, object_id: int) -> object:
+        return self._object(int(object_id)).mesh
+
+    def symmetries(self, object_id: int) -> list[np.ndarray]:
+        return shard_symmetries(self._object(int(object_id)).symmetries)
 
 
 class CatalogObjects:
@@ -47,7 +66,7 @@ class BenchmarkObjects:
     """The pipeline's catalog interface (``get(object_id)``) over a benchmark's objects: the mesh
     from the object source, the crop points from the benchmark's samples."""
 
-    def __init__(self, objects: "ProceduralObjects | CatalogObjects") -> None:
+    def __init__(self, objects: "ProceduralObjects | GeneratedObjects | CatalogObjects") -> None:
         self.objects = objects
         self._models: dict[str, SimpleNamespace] = {}
 
@@ -69,33 +88,36 @@ class VsdScorer:
     """VSD of poses against a sample's scene depth (BOP19: delta 15 mm, tau 0.05-0.5 d), from
     depth renders of the object at the estimated and the true pose in the full image."""
 
-    def __init__(self, objects: ProceduralObjects | CatalogObjects, width: int, height: int) -> None:
+    def __init__(self, objects: ProceduralObjects | GeneratedObjects | CatalogObjects, width: int, height: int) -> None:
         from service.rendering import Renderer  # noqa: PLC0415
 
         self.objects = objects
         self.renderer = Renderer(width, height)
 
-    def _depth(self, object_id: int, pose: np.ndarray, K: np.ndarray) -> np.ndarray:
+    def _depth(self, object_id: int, pose: np.ndarray, K: np.ndarray, size: tuple[int, int]) -> np.ndarray:
         from service.rendering import SceneItem  # noqa: PLC0415
 
         item = SceneItem(object_id, self.objects.mesh(object_id), pose)
-        return self.renderer.render([item], K, depth_only=True).depth
+        return self.renderer.render([item], K, *size, depth_only=True).depth
 
     def errors(self, object_id: int, poses: list[np.ndarray], pose_gt: np.ndarray, K: np.ndarray,
                scene_depth: np.ndarray, diameter: float) -> np.ndarray:
         """(len(poses), len(BOP_VSD_TAUS)) VSD errors; ``scene_depth`` in metres (0 = none)."""
-        depth_gt = self._depth(object_id, pose_gt, K)
+        size = scene_depth.shape[::-1]  # (width, height): sets may mix image sizes (synth-v2 does)
+        depth_gt = self._depth(object_id, pose_gt, K, size)
         taus = [t * diameter for t in metrics.BOP_VSD_TAUS]
-        return np.array([metrics.vsd(self._depth(object_id, pose, K), depth_gt, scene_depth, VSD_DELTA_M, taus, K=K)
+        return np.array([metrics.vsd(self._depth(object_id, pose, K, size), depth_gt, scene_depth, VSD_DELTA_M, taus, K=K)
                          for pose in poses])
 
     def close(self) -> None:
         self.renderer.close()
 
 
-def object_source(cfg: EvalConfig, data: dict[str, np.ndarray]) -> ProceduralObjects | CatalogObjects | None:
+def object_source(cfg: EvalConfig, data: dict[str, np.ndarray]) -> ProceduralObjects | GeneratedObjects | CatalogObjects | None:
     """Where meshes and symmetries come from: ``--meshes`` if given, procedural shapes for
     synthetic sets, none for BOP sets without ``--meshes`` (no VSD then)."""
     if cfg.meshes:
         return CatalogObjects(cfg.meshes)
-    return None if "bop_obj_id" in data else ProceduralObjects()
+    if "bop_obj_id" in data:
+        return None
+    return GeneratedObjects() if "generator" in data else ProceduralObjects()

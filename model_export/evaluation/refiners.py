@@ -10,7 +10,7 @@ from typing import Protocol
 import numpy as np
 
 from model_export.evaluation.config import EvalConfig
-from model_export.evaluation.objects import BenchmarkObjects, CatalogObjects, ProceduralObjects
+from model_export.evaluation.objects import BenchmarkObjects, CatalogObjects, GeneratedObjects, ProceduralObjects
 from model_export.evaluation.shards import ShardArrays
 from service.pipeline import RefineTarget, prepare_rendered
 
@@ -52,7 +52,7 @@ class OnnxGMFlowPasses(OnnxGMFlow):
     classical polish.  ``refine`` returns the pose after each pass (each of ``steps``
     iterations) and after the polish instead of after each iteration."""
 
-    def __init__(self, model_dir: str, threads: int, steps: int, objects: "ProceduralObjects | CatalogObjects",
+    def __init__(self, model_dir: str, threads: int, steps: int, objects: "ProceduralObjects | GeneratedObjects | CatalogObjects",
                  polish: int = 0, pose_readout: str = "") -> None:
         from service.rendering import RendererPool  # noqa: PLC0415
 
@@ -129,7 +129,7 @@ class InitialPoses:
         return [pose] * iterations, np.zeros(len(pose))
 
 
-def make_refiner(cfg: EvalConfig, objects: "ProceduralObjects | CatalogObjects | None" = None) -> BatchRefiner:
+def make_refiner(cfg: EvalConfig, objects: "ProceduralObjects | GeneratedObjects | CatalogObjects | None" = None) -> BatchRefiner:
     if cfg.full_image_passes and (cfg.method != "gmflow" or cfg.backend != "onnx"):
         raise ValueError("--passes and --polish apply to --method gmflow --backend onnx (the service's loop) only")
     if cfg.pose_readout and (cfg.method != "gmflow" or cfg.backend != "onnx"):
