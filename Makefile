@@ -7,7 +7,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 PIP := $(PY) -m pip --disable-pip-version-check -q
 
-.PHONY: run test test-fast venv venv-dev proto clean-venv
+.PHONY: run test test-fast lint venv venv-dev proto clean-venv
 
 # Runtime only (what the Docker image carries): no torch.
 $(VENV)/.runtime: pyproject.toml
@@ -27,7 +27,11 @@ venv-dev: $(VENV)/.dev
 run: $(VENV)/.runtime
 	$(VENV)/bin/gmflow serve $(ARGS)
 
-test: $(VENV)/.dev
+# ruff, configured in pyproject.toml; CI (.ci/run) runs it through `make test`.
+lint: $(VENV)/.dev
+	$(VENV)/bin/ruff check .
+
+test: lint
 	$(PY) -m pytest -q $(ARGS)
 
 test-fast: $(VENV)/.dev

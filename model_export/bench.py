@@ -38,6 +38,7 @@ import argparse
 import hashlib
 import json
 import os
+import platform
 import tempfile
 import time
 from dataclasses import dataclass
@@ -210,7 +211,7 @@ def stage_functions(pipeline, torch_side: TorchRefiner, case: Case) -> dict[str,
         return p.renderers.get().render([SceneItem(case.target.object_id, obj.mesh, pose0)], prep.K_crop, p.size, p.size,
                                         lighting=FIXED_LIGHTING)
 
-    nchw = lambda a: np.ascontiguousarray(a.transpose(2, 0, 1)[None], dtype=np.float32)  # noqa: E731
+    nchw = lambda a: np.ascontiguousarray(a.transpose(2, 0, 1)[None], dtype=np.float32)
     enc_in = (nchw(prep.target_crop), nchw(prep.render_rgb), prep.render_geometry[None].astype(np.float32))
     state = model.encode(*enc_in)
     h = p.size // model.spec.flow_stride
@@ -294,7 +295,8 @@ def ort_profile(model_dir: Path, threads: int, feeds: dict[str, dict[str, np.nda
             opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
             opts.enable_profiling = True
             opts.profile_file_prefix = str(Path(tmp) / graph)
-            session = ort.InferenceSession(str(model_dir / manifest[graph]["file"]), opts, providers=["CPUExecutionProvider"])
+            session = ort.InferenceSession(str(model_dir / manifest[graph]["file"]), opts,
+                                           providers=["CPUExecutionProvider"])
             for _ in range(runs):
                 session.run(None, feeds[graph])
             events = json.loads(Path(session.end_profiling()).read_text())
@@ -312,8 +314,8 @@ def ort_profile(model_dir: Path, threads: int, feeds: dict[str, dict[str, np.nda
 # ----------------------------------------------------------------------------- report
 
 
-ROW_LABELS = {"decode": "decode PNG (shared)", "decode_jpeg": "decode JPEG q95 (shared)", "crop": "crop (shared)", "render": "render (shared)", "encode": "encode",
-              "step": "step (one)", "projection": "projection"}
+ROW_LABELS = {"decode": "decode PNG (shared)", "decode_jpeg": "decode JPEG q95 (shared)", "crop": "crop (shared)",
+              "render": "render (shared)", "encode": "encode", "step": "step (one)", "projection": "projection"}
 
 
 def format_report(result: dict) -> str:
@@ -340,7 +342,8 @@ def format_report(result: dict) -> str:
     lines += ["", f"Compute ({result['flops_method']}):",
               f"  {'graph':10s} {'GFLOP':>8s} {'ORT GFLOP/s':>12s} {'% peak':>7s} {'eager GFLOP/s':>14s} {'% peak':>7s}"]
     for graph, c in result["compute"].items():
-        lines.append(f"  {graph:10s} {c['gflop']:8.3f} {c['onnxruntime_gflops']:12.2f} {100 * c['onnxruntime_gflops'] / peak:6.1f}% "
+        lines.append(f"  {graph:10s} {c['gflop']:8.3f} {c['onnxruntime_gflops']:12.2f} "
+                     f"{100 * c['onnxruntime_gflops'] / peak:6.1f}% "
                      f"{c['pytorch_gflops']:14.2f} {100 * c['pytorch_gflops'] / peak:6.1f}%")
     lines.append(f"  matmul peak: {peak:.2f} GFLOP/s ({result['matmul_method']})")
     for graph, ops in result.get("ort_profile", {}).items():
@@ -358,7 +361,6 @@ def _cpu_name() -> str:
                 return line.split(":", 1)[1].strip()
     except OSError:
         pass
-    import platform  # noqa: PLC0415
 
     return platform.processor() or platform.machine()
 
@@ -378,7 +380,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=2, help="intra-op threads of both runtimes and of the matmul peak")
     p.add_argument("--iterations", type=int, nargs="+", default=[4, 8], help="N of the end-to-end rows")
     p.add_argument("--passes", type=int, nargs="*", default=[2, 3],
-                   help="render-and-refine passes of the extra end-to-end rows (service path only, N = the first --iterations)")
+                   help="render-and-refine passes of the extra end-to-end rows (service path only, "
+                        "N = the first --iterations)")
     p.add_argument("--polish", type=int, nargs="*", default=[2],
                    help="classical polish iterations of the extra end-to-end rows: after one pass and after the "
                         "most --passes (service path only)")
@@ -428,7 +431,8 @@ def run(args: argparse.Namespace) -> int:
     warnings = []
     from model_export.network import GMFlowConfig  # noqa: PLC0415
 
-    if GMFlowConfig.from_dict(torch_side.checkpoint["model_config"]) != GMFlowConfig.from_dict(model.manifest["model_config"]):
+    checkpoint_config = GMFlowConfig.from_dict(torch_side.checkpoint["model_config"])
+    if checkpoint_config != GMFlowConfig.from_dict(model.manifest["model_config"]):
         print(f"the checkpoint's model config differs from {args.model}/manifest.json: not the same network")
         return 2
     if hashlib.sha256(checkpoint.read_bytes()).hexdigest() != model.manifest.get("source_checkpoint", {}).get("sha256"):
@@ -489,7 +493,7 @@ def run(args: argparse.Namespace) -> int:
         "warnings": warnings,
     }
     if args.profile:
-        nchw = lambda a: np.ascontiguousarray(a.transpose(2, 0, 1)[None], dtype=np.float32)  # noqa: E731
+        nchw = lambda a: np.ascontiguousarray(a.transpose(2, 0, 1)[None], dtype=np.float32)
         prep = case.prepared
         enc_feeds = {"target": nchw(prep.target_crop), "render": nchw(prep.render_rgb),
                      "render_geometry": prep.render_geometry[None].astype(np.float32)}

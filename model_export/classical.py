@@ -7,16 +7,15 @@ shards that ``model_export.evaluation`` reads.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from model_export.evaluation.shards import ShardArrays
+from model_export.shapes import ShapeCache
 from service.classical import ClassicalConfig, ClassicalRefiner, RigidObject
 from service.rendering import Renderer
-
-if TYPE_CHECKING:
-    from model_export.shapes import ShapeCache
+from service.scenes import HEIGHT, WIDTH
 
 
 class ShardClassicalRefiner:
@@ -57,16 +56,12 @@ class ShardClassicalRefiner:
 
     def _get_refiner(self) -> ClassicalRefiner:
         if self._refiner is None:
-            from service.scenes import HEIGHT, WIDTH  # noqa: PLC0415
-
             self._refiner = ClassicalRefiner(None, Renderer(WIDTH, HEIGHT, max_meshes=self.max_meshes),
                                              config=self.config)
         return self._refiner
 
     def _mesh(self, shape_seed: int) -> Any:
         if self._shapes is None:
-            from model_export.shapes import ShapeCache  # noqa: PLC0415
-
             self._shapes = ShapeCache(self.max_meshes)
         return self._shapes.get(shape_seed)
 

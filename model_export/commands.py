@@ -48,7 +48,8 @@ class PipelineBenchmark:
     """``gmflow bench pipeline``: ONNX Runtime against PyTorch eager per stage (:mod:`model_export.bench`)."""
 
     def add_parser(self, subparsers: argparse._SubParsersAction, name: str) -> argparse.ArgumentParser:
-        from model_export.bench import add_arguments  # torch is imported only when the benchmark runs
+        # every gmflow invocation builds this parser: model_export.bench imports torch only when it runs
+        from model_export.bench import add_arguments  # noqa: PLC0415
 
         parser = subparsers.add_parser(name, help="pipeline stages: ONNX Runtime vs PyTorch eager, GFLOP/s (needs torch)")
         add_arguments(parser)
@@ -59,7 +60,7 @@ class PipelineBenchmark:
         if importlib.util.find_spec("torch") is None:
             return _needs_training_extra(ImportError("gmflow bench pipeline compares ONNX Runtime with PyTorch "
                                                      "eager and needs torch"))
-        from model_export.bench import run
+        from model_export.bench import run  # noqa: PLC0415 - as in add_parser
 
         return int(run(args) or 0)
 

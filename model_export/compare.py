@@ -71,8 +71,8 @@ def paired_rows(a: dict[str, np.ndarray], b: dict[str, np.ndarray], iterations: 
 
 
 def markdown(rows: list[dict], label_a: str, label_b: str, threshold: float) -> str:
-    fmt = lambda x: "n/a" if x is None else f"{x:.1f}"  # noqa: E731
-    fmt_p = lambda p: "< 0.001" if p < 0.001 else f"{p:.3f}"  # noqa: E731
+    fmt = lambda x: "n/a" if x is None else f"{x:.1f}"
+    fmt_p = lambda p: "< 0.001" if p < 0.001 else f"{p:.3f}"
     header = ["subset", "N", "samples", f"{label_a} ADD-{threshold}d", f"{label_b} ADD-{threshold}d",
               f"only {label_a}", f"only {label_b}", "McNemar p"]
     return markdown_table(header, [[r["subset"], r["N"], r["samples"], fmt(r["recall_a"]), fmt(r["recall_b"]),
@@ -80,7 +80,8 @@ def markdown(rows: list[dict], label_a: str, label_b: str, threshold: float) -> 
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("a", help="evaluation folder or errors .npz of method A")
     parser.add_argument("b", help="the same for method B, on the same samples")
     parser.add_argument("--iterations", default="4", help="comma-separated N to compare at")

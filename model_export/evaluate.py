@@ -42,6 +42,7 @@ Writes ``<out>/report.json``, ``<out>/report.md`` and a BOP results CSV.
 from __future__ import annotations
 
 import argparse
+import sys
 
 from model_export.evaluation.config import EvalConfig
 from model_export.evaluation.report import evaluate, markdown
@@ -49,9 +50,8 @@ from service.readout import READOUTS
 
 
 def main(argv: list[str] | None = None) -> None:
-    import sys  # noqa: PLC0415
-
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     defaults = EvalConfig()
     parser.add_argument("--data", default=defaults.data, help="benchmark shard folder (synth-v1)")
     parser.add_argument("--model", default=defaults.model, help="exported model folder")

@@ -41,11 +41,16 @@ from typing import Sequence
 
 import cv2
 import numpy as np
+from scipy.ndimage import distance_transform_edt
 
 from model_export.evaluation.shards import load_benchmark
+from model_export.shapes import make_shape
 from model_export.synth import IMAGE_HEIGHT, IMAGE_WIDTH
 from service import geometry as geo
 from service import metrics
+from service.model import OnnxRefinerModel
+from service.overlay import draw_outlines
+from service.pipeline import RefinementPipeline, RefineTarget, prepare_rendered
 
 KINDS = ("complete", "occluded", "truncated")
 COLUMNS = ("target crop", "render at $P_0$", "intermediate flow $f_{inter}$", "render warped by $f_{inter}$",
@@ -114,7 +119,7 @@ class LoopTrace:
 def trace_loop(model, prepared, iterations: int) -> LoopTrace:
     """One object through encoder and ``iterations`` steps exactly as
     ``RefinementPipeline.iterate`` runs them, keeping every step's intermediate flow."""
-    nchw = lambda a: np.ascontiguousarray(a.transpose(2, 0, 1)[None], dtype=np.float32)  # noqa: E731
+    nchw = lambda a: np.ascontiguousarray(a.transpose(2, 0, 1)[None], dtype=np.float32)
     state = model.encode(nchw(prepared.target_crop), nchw(prepared.render_rgb),
                          prepared.render_geometry[None].astype(np.float32))
     stride = model.spec.flow_stride
@@ -165,8 +170,6 @@ def flow_to_rgb(flow: np.ndarray, mask: np.ndarray, max_magnitude: float) -> np.
 def extend_flow(flow: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """``flow`` with every pixel off ``mask`` given the flow of its nearest mask pixel, so that
     :func:`invert_flow` can start anywhere (the object may move further than its own size)."""
-    from scipy.ndimage import distance_transform_edt  # noqa: PLC0415
-
     if mask.all() or not mask.any():
         return flow.astype(np.float32)
     _, (rows, cols) = distance_transform_edt(~mask, return_indices=True)
@@ -207,8 +210,6 @@ def warp_render(render: np.ndarray, mask: np.ndarray, flow: np.ndarray) -> tuple
 def outline_panel(target_crop: np.ndarray, K_crop: np.ndarray, mesh, poses: dict[str, np.ndarray],
                   scale: int = 3) -> np.ndarray:
     """The target crop enlarged ``scale`` times with the mesh's outline at each pose."""
-    from service.overlay import draw_outlines  # noqa: PLC0415
-
     size = target_crop.shape[0] * scale
     big = cv2.resize(target_crop, (size, size), interpolation=cv2.INTER_LINEAR)
     # pixel centres: crop pixel j (centre j) becomes scale * (j + 0.5) - 0.5 in the enlarged image
@@ -223,9 +224,6 @@ def outline_panel(target_crop: np.ndarray, K_crop: np.ndarray, mesh, poses: dict
 
 def figure_rows(model, data: dict[str, np.ndarray], picks: dict[str, int], iterations: int) -> list[dict]:
     """Every panel of every row, plus the numbers the row's label shows."""
-    from model_export.shapes import make_shape  # noqa: PLC0415
-    from service.pipeline import RefinementPipeline, RefineTarget, prepare_rendered  # noqa: PLC0415
-
     # the figure shows the network's own loop, so the pose head's readout whatever the manifest names
     pipeline = RefinementPipeline(model, catalog=None, renderers=None, pose_readout="head")
     stride = model.spec.flow_stride
@@ -296,8 +294,6 @@ def make_figure(model_dir: str | Path, data_dir: str | Path, out: Path, iteratio
                 overrides: dict[str, int] | None = None, command: str = "") -> list[dict]:
     """Write the figure and ``<out>.json`` (which samples, their errors); returns the rows
     without their panels."""
-    from service.model import OnnxRefinerModel  # noqa: PLC0415
-
     os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")  # outline drawing needs no GL, meshes may
     model = OnnxRefinerModel(model_dir, intra_op_threads=threads)
     data = load_benchmark(data_dir)

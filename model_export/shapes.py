@@ -16,6 +16,7 @@ from collections import OrderedDict
 
 import numpy as np
 import trimesh
+from shapely.geometry import Polygon  # trimesh's extrusion uses shapely
 
 TRAIN_SHAPES = 600
 HELD_OUT_SHAPE_OFFSET = 1_000_000
@@ -50,8 +51,6 @@ def _primitive(rng: np.random.Generator) -> trimesh.Trimesh:
         radii = rng.uniform(0.2, 0.5, size=n)
         if rng.random() < 0.5:  # star-like: alternate radii
             radii[::2] *= 0.5
-        from shapely.geometry import Polygon  # trimesh's extrusion uses shapely
-
         poly = Polygon(np.stack([radii * np.cos(angles), radii * np.sin(angles)], axis=1)).buffer(0)
         if poly.is_empty or poly.area < 1e-3:
             return trimesh.creation.box(extents=rng.uniform(0.3, 1.0, size=3))

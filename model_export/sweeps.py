@@ -107,7 +107,7 @@ def parse_methods(methods: str, model: str, extra_models: Sequence[str], backend
     ``extra_models`` are ``NAME=DIR`` strings; ``limit`` caps every method, ``classical_samples``
     the classical baseline (the smaller of the two wins); ``pose_readout`` applies to every
     learned model ("" = each manifest's)."""
-    cap = lambda n: min(x for x in (n, limit) if x) if (n or limit) else 0  # noqa: E731
+    cap = lambda n: min(x for x in (n, limit) if x) if (n or limit) else 0
     specs: list[MethodSpec] = []
     missing: list[dict] = []
     for name in [m.strip() for m in methods.split(",") if m.strip()]:
@@ -603,7 +603,7 @@ def table_ablation(reports: Sequence[dict], noise: dict | None) -> str:
     learned.sort(key=lambda r: (r.get("label", r["name"]) != MAIN_LABEL, r.get("label", r["name"])))
     init = next((r for r in reports if r["config"]["method"] == "init"), None)
     rows = []
-    cell = lambda r, thr, col: _fmt(r["add_recall_pct"][f"ADD-{thr}d all"].get(col))  # noqa: E731
+    cell = lambda r, thr, col: _fmt(r["add_recall_pct"][f"ADD-{thr}d all"].get(col))
     for row_id, title, variant in ABLATION_ROWS:
         matching = [r for r in learned if r.get("variant") == variant]
         if not matching:

@@ -34,6 +34,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
 from model_export.synth_v2 import IMAGE_SIZES, V2_KEYS, V2Config, V2SampleGenerator, occluded_v2_config, synth_v2_config
 from model_export.shapes import HELD_OUT_SHAPE_OFFSET, TRAIN_SHAPES, make_shape, mesh_diameter, sample_surface_points
@@ -119,7 +120,8 @@ def random_background(rng: np.random.Generator, width: int, height: int) -> np.n
         elif kind == 1:
             cv2.circle(img, (x, y), int(rng.integers(3, 80)), colour, -1)
         else:
-            cv2.line(img, (x, y), (int(rng.integers(0, width)), int(rng.integers(0, height))), colour, int(rng.integers(1, 8)))
+            end = (int(rng.integers(0, width)), int(rng.integers(0, height)))
+            cv2.line(img, (x, y), end, colour, int(rng.integers(1, 8)))
     grain = np.empty(img.shape, dtype=np.int16)
     cv2.setRNGSeed(int(rng.integers(0, 2**31)))  # seeded per sample: shards stay reproducible
     cv2.randn(grain, 0, float(rng.uniform(2, 12)))  # cv2's RNG: ~10x faster than numpy's here
@@ -243,7 +245,8 @@ def flat_coloured(mesh, rgb: np.ndarray):
 
 def _photometric_jitter(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     gain = rng.uniform(0.7, 1.3) * rng.uniform(0.85, 1.15, size=3)
-    img = cv2.convertScaleAbs(image.astype(np.float32) * gain.astype(np.float32), alpha=1.0, beta=float(rng.uniform(-25, 25)))
+    img = cv2.convertScaleAbs(image.astype(np.float32) * gain.astype(np.float32), alpha=1.0,
+                              beta=float(rng.uniform(-25, 25)))
     if rng.random() < 0.3:
         img = cv2.GaussianBlur(img, (0, 0), rng.uniform(0.3, 1.2))
     noise = np.empty(img.shape, dtype=np.int16)
@@ -297,8 +300,6 @@ def generate_shards(out_dir: Path, cfg: SynthConfig, seed: int, num_samples: int
             todo.append((cfg, seed, i, size, str(out_dir), full_image))
     (out_dir / "config.json").write_text(json.dumps({"synth": asdict(cfg), "seed": seed, "num_samples": num_samples,
                                                      "shard_size": shard_size, "full_image": full_image}, indent=1))
-    from tqdm import tqdm
-
     ctx = mp.get_context("spawn")  # GL contexts do not survive fork
     with ctx.Pool(workers) as pool:
         paths = list(tqdm(pool.imap_unordered(write_shard, todo), total=len(todo), desc="shards"))

@@ -21,7 +21,7 @@ initial pose: the mesh with its texture, the fixed lighting, a black background)
 - **camera**: per-sample intrinsics (fx in 450-750 px, fy within 3 % of it, the principal point
   up to 30 px off centre), 640x480 or 1280x720 images, the camera pitched 10-70 deg down at the
   support plane, objects 0.3-1.5 m away (closer when small, so that they span >= 40 px).
-- **sensor**: white balance and gamma shifts, vignetting, motion and defocus blur, shot and
+- **sensor**: auto-exposure, white balance and gamma shifts, vignetting, motion and defocus blur, shot and
   read noise, JPEG at quality 50-95.
 
 Held out for the synth-v2 benchmark: the shape family ``tool``, the texture family ``marble``,
@@ -46,7 +46,7 @@ from PIL import Image
 from model_export.families import SHAPE_FAMILIES, FamilyShape, make_family_shape, sample_family
 from model_export.sampling import encode_scene_depth, random_rotation, sample_initial_pose
 from model_export.shapes import sample_surface_points
-from model_export.textures import APPEARANCE_CLASSES, Appearance, make_texture, photo_background, sample_appearance
+from model_export.textures import APPEARANCE_CLASSES, Appearance, photo_background, sample_appearance
 from service.geometry import compute_crop, make_pose, warp_to_crop
 from service.rendering import FIXED_LIGHTING, Renderer, SceneItem, import_pyrender, make_program_cache
 
@@ -59,8 +59,8 @@ IMAGE_SIZES = ((640, 480), (1280, 720))
 MAX_PLACEMENT_ATTEMPTS = 100
 # what a v2 sample stores beyond v1's keys (model_export.synth.SHARD_KEYS)
 V2_KEYS = ("symmetries", "symmetric", "appearance_class", "family", "generator")
-POOL_SIZE = 24
-BACKDROP_HALF_SIZE_M = 4.0  # support planes and walls: 8 m squares, wider than any view of them  # distractor objects and background textures per shard, reused across its samples
+POOL_SIZE = 24  # distractor objects and background textures per shard, reused across its samples
+BACKDROP_HALF_SIZE_M = 4.0  # support planes and walls: 8 m squares, wider than any view of them
 
 # OpenGL camera looks down -z with y up; OpenCV's looks down +z with y down.
 _CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -349,14 +349,17 @@ def _quad(centre: np.ndarray, u_axis: np.ndarray, v_axis: np.ndarray, half_size:
 
 def apply_sensor(image: np.ndarray, rng: np.random.Generator, centre: np.ndarray | None = None,
                  radius: float | None = None) -> np.ndarray:
-    """A camera between the rendered radiance and the stored image: white balance and gamma,
+    """A camera between the rendered radiance and the stored image: auto-exposure (the mean
+    level drawn in 0.3-0.55, the gain within 0.5-4), white balance and gamma,
     vignetting (about ``centre`` at ``radius`` px, by default the image's own centre and half
     diagonal), motion or defocus blur, shot + read noise, JPEG.  (H, W, 3) uint8 -> same."""
     h, w = image.shape[:2]
     centre = np.array([(w - 1) / 2, (h - 1) / 2]) if centre is None else centre
     radius = np.hypot(w, h) / 2 if radius is None else radius
     img = image.astype(np.float32) / 255.0
-    img *= rng.uniform(0.85, 1.15, size=3).astype(np.float32) * np.float32(rng.uniform(0.75, 1.25))
+    # auto-exposure: a camera brings the mean level near mid-grey however weak the lights were
+    exposure = np.clip(rng.uniform(0.3, 0.55) / max(float(img.mean()), 1e-3), 0.5, 4.0)
+    img *= rng.uniform(0.85, 1.15, size=3).astype(np.float32) * np.float32(rng.uniform(0.8, 1.2) * exposure)
     img = np.clip(img, 0, 1) ** np.float32(rng.uniform(0.8, 1.25))
     if rng.random() < 0.5:
         yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
@@ -594,8 +597,8 @@ class V2SampleGenerator:
                 lateral = rng.normal(scale=d * cfg.occluder_spread, size=3)
                 lateral -= centre * np.dot(lateral, centre) / np.dot(centre, centre)
                 position = centre * rng.uniform(0.55, 0.9) + lateral
-                items.append(Placed(("object", occ_index), occ.mesh, make_pose(random_rotation(rng), position), occ.appearance.image,
-                                    occ.appearance.metallic, occ.appearance.roughness))
+                items.append(Placed(("object", occ_index), occ.mesh, make_pose(random_rotation(rng), position),
+                                    occ.appearance.image, occ.appearance.metallic, occ.appearance.roughness))
         if has_plane:  # distractors standing on the plane around the object
             side = np.cross(up, centre / np.linalg.norm(centre))
             side /= np.linalg.norm(side)
@@ -607,8 +610,8 @@ class V2SampleGenerator:
                 offset = (side * rng.choice([-1, 1]) * rng.uniform(0.6, 2.5) + depthwise * rng.uniform(-1.5, 2.5))
                 base = plane_point + offset * (d + other.diameter) / 2
                 lift = -float((other.shape.vertices @ turn.T @ up).min())
-                items.append(Placed(("object", other_index), other.mesh, make_pose(turn, base + up * lift), other.appearance.image,
-                                    other.appearance.metallic, other.appearance.roughness))
+                items.append(Placed(("object", other_index), other.mesh, make_pose(turn, base + up * lift),
+                                    other.appearance.image, other.appearance.metallic, other.appearance.roughness))
         lights, ambient = self._lights(rng, centre, up)
         return pose_gt, items, lights, ambient
 

@@ -564,7 +564,7 @@ def _label_texture(rng: np.random.Generator, size: int) -> np.ndarray:
 
 def _skimage_photo(name: str) -> Callable[[], np.ndarray]:
     def load() -> np.ndarray:
-        import skimage.data  # a training-side dependency: imported only when a photo is needed
+        import skimage.data  # noqa: PLC0415 - a training-side dependency: imported only when a photo is needed
 
         image = getattr(skimage.data, name)()
         return image[0] if isinstance(image, tuple) else image  # stereo_motorcycle: (left, right, disparity)
@@ -574,7 +574,7 @@ def _skimage_photo(name: str) -> Callable[[], np.ndarray]:
 
 def _matplotlib_photo(file_name: str) -> Callable[[], np.ndarray]:
     def load() -> np.ndarray:
-        from matplotlib import cbook
+        from matplotlib import cbook  # noqa: PLC0415 - as skimage: only when its photo is needed
 
         with Image.open(cbook.get_sample_data(file_name, asfileobj=False)) as image:
             return np.asarray(image.convert("RGB"))

@@ -70,7 +70,8 @@ def rotation_from_6d(rot6d: torch.Tensor) -> torch.Tensor:
     return torch.stack([b1, b2, b3], dim=-1)
 
 
-def apply_pose_update(pose: torch.Tensor, rot6d: torch.Tensor, trans_update: torch.Tensor, K_crop: torch.Tensor) -> torch.Tensor:
+def apply_pose_update(pose: torch.Tensor, rot6d: torch.Tensor, trans_update: torch.Tensor,
+                      K_crop: torch.Tensor) -> torch.Tensor:
     """Batched :func:`service.geometry.apply_pose_update`: pose (B, 4, 4), rot6d (B, 6),
     trans_update (B, 3) = (v_x, v_y, log v_z), K_crop (B, 3, 3) -> (B, 4, 4)."""
     rot = rotation_from_6d(rot6d) @ pose[:, :3, :3]

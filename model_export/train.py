@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from model_export.data import ShardDataset, augment_target
 from model_export.losses import sequence_loss
@@ -267,8 +268,6 @@ def train(tc: TrainConfig) -> Path:
                     "step": step, "model_config": cfg.to_dict(), "train_config": asdict(tc)}, str(path) + ".tmp")
         os.replace(str(path) + ".tmp", path)
 
-    from tqdm import tqdm
-
     bar = tqdm(total=tc.steps, initial=step, mininterval=30, disable=rank != 0)
     last_ckpt = time.time()
     t_start = time.time()
@@ -302,7 +301,7 @@ def train(tc: TrainConfig) -> Path:
             vals = ["", "", ""]
             if val is not None and step % tc.val_every == 0:
                 v = validate(model, val, tc, device)
-                vals = [round(v["val_add01_init"], 4), round(v["val_add01_n1"], 4), round(v[f"val_add01_n{tc.iterations}"], 4)]
+                vals = [round(v[k], 4) for k in ("val_add01_init", "val_add01_n1", f"val_add01_n{tc.iterations}")]
                 save(out / f"step_{step:06d}.pt")
             writer.writerow(row + vals)
             log_file.flush()

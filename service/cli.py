@@ -1,6 +1,9 @@
 """``gmflow`` command line: serve, refine, demo, loadtest, bench (serving side, no torch), and
 the commands that installed packages register (:mod:`service.commands`: train, export, eval,
-synth and bop come with the ``train`` extra)."""
+synth and bop come with the ``train`` extra).
+
+Each command imports what it runs inside its function, so that building the parser (every
+invocation) loads neither the renderer, nor ONNX Runtime, nor the gRPC server."""
 
 from __future__ import annotations
 
@@ -134,7 +137,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--polish-iterations", type=int, default=None,
                    help="classical polish iterations after the last pass (0 = off; default: server default)")
     p.add_argument("--trace", action="store_true")
-    p.add_argument("--overlay", default="", help="write a PNG with the outline at the initial (red) and refined (green) pose")
+    p.add_argument("--overlay", default="",
+                   help="write a PNG with the outline at the initial (red) and refined (green) pose")
     p.add_argument("--objects", default="", help="objects folder (for --overlay)")
     p.set_defaults(func=_cmd_refine)
 

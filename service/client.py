@@ -10,6 +10,7 @@ Retries on UNAVAILABLE use gRPC's own retry policy (service config), with deadli
 from __future__ import annotations
 
 import json
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Iterator
@@ -119,8 +120,6 @@ class PoseRefinerClient:
 
     def wait_ready(self, timeout_s: float = 60.0) -> None:
         """Block until health reports SERVING (the model is loaded and warmed up)."""
-        import time  # noqa: PLC0415
-
         deadline = time.monotonic() + timeout_s
         while True:
             try:

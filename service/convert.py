@@ -58,7 +58,8 @@ def pose_from_proto(msg: pb.Pose, field: str) -> np.ndarray:
     rot = rot.reshape(3, 3)
     err = float(np.abs(rot @ rot.T - np.eye(3)).max())
     if err > ORTHONORMAL_TOLERANCE:
-        raise InvalidArgument(f"{field}.rotation", f"is not a rotation matrix (max |R R^T - I| = {err:.3g} > {ORTHONORMAL_TOLERANCE})")
+        raise InvalidArgument(f"{field}.rotation",
+                              f"is not a rotation matrix (max |R R^T - I| = {err:.3g} > {ORTHONORMAL_TOLERANCE})")
     if np.linalg.det(rot) <= 0:
         raise InvalidArgument(f"{field}.rotation", "has determinant <= 0 (a reflection, not a rotation)")
     if trans[2] <= 0:

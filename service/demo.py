@@ -11,15 +11,20 @@ import tempfile
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from service import geometry as geo
+from service.catalog import ObjectCatalog
+from service.client import PoseRefinerClient
 from service.config import ServerConfig
+from service.metrics import add
+from service.overlay import draw_outlines
+from service.rendering import Renderer
+from service.scenes import make_scene
 
 
 def _errors(pose: np.ndarray, gt: np.ndarray, points: np.ndarray, diameter: float) -> dict:
-    from service.metrics import add  # noqa: PLC0415
-
     err = add(pose, gt, points)
     return {"add_mm": round(1e3 * err, 2), "add_over_diameter": round(err / diameter, 4),
             "rotation_deg": round(geo.rotation_angle_deg(pose[:3, :3], gt[:3, :3]), 2),
@@ -49,14 +54,6 @@ def start_local_server(model: str = "", objects: str = "", extra: list[str] | No
 
 
 def run_demo(args: argparse.Namespace) -> int:
-    import cv2  # noqa: PLC0415
-
-    from service.catalog import ObjectCatalog  # noqa: PLC0415
-    from service.client import PoseRefinerClient  # noqa: PLC0415
-    from service.overlay import draw_outlines  # noqa: PLC0415
-    from service.rendering import Renderer  # noqa: PLC0415
-    from service.scenes import make_scene  # noqa: PLC0415
-
     objects = args.objects or ServerConfig().objects
     catalog = ObjectCatalog(objects)
     rng = np.random.default_rng(args.seed)
@@ -86,7 +83,8 @@ def run_demo(args: argparse.Namespace) -> int:
         "polish_updates": result.polish_updates,
         "server_ms": round(result.timings["total_ms"], 1), "overlay": args.overlay,
     }
-    canvas = draw_outlines(scene.image, scene.K, obj.mesh, [(scene.poses_init[0], (255, 60, 60)), (result.pose, (60, 255, 60))])
+    canvas = draw_outlines(scene.image, scene.K, obj.mesh,
+                           [(scene.poses_init[0], (255, 60, 60)), (result.pose, (60, 255, 60))])
     cv2.imwrite(args.overlay, cv2.cvtColor(canvas, cv2.COLOR_RGB2BGR))
     print(json.dumps(report, indent=1))
     return 0

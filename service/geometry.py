@@ -144,7 +144,7 @@ def compute_crop(
 
 def warp_to_crop(image: np.ndarray, crop: Crop, interpolation: int | None = None) -> np.ndarray:
     """Resample ``image`` (H, W[, C]) into the crop; pixels outside the image become 0."""
-    import cv2  # local import: keeps the geometry core importable without OpenCV
+    import cv2  # noqa: PLC0415 - keeps the geometry core importable without OpenCV
 
     flags = cv2.INTER_LINEAR if interpolation is None else interpolation
     return cv2.warpAffine(

@@ -214,7 +214,7 @@ class Report:
 
     @staticmethod
     def _latency_dict(hist: LatencyHistogram) -> dict[str, float]:
-        ms = lambda v: round(1e3 * v, 3) if math.isfinite(v) else None  # noqa: E731
+        ms = lambda v: round(1e3 * v, 3) if math.isfinite(v) else None
         out = {"mean": ms(hist.mean), "min": ms(hist.min), "max": ms(hist.max)}
         for q, v in zip(PERCENTILES, hist.percentiles(PERCENTILES)):
             out[f"p{q:g}"] = ms(v)
@@ -266,7 +266,8 @@ class Report:
             lines += ["", "Latency distribution:"]
             lines += [f"  {name:>6} {lat[name]:10.2f} ms" for name in (f"p{q:g}" for q in PERCENTILES)]
             if self.errors and self.ok_latencies.count:
-                lines.append(f"  (OK calls only: p50 {d['latency_ok_ms']['p50']:.2f} ms, p99 {d['latency_ok_ms']['p99']:.2f} ms)")
+                ok_ms = d["latency_ok_ms"]
+                lines.append(f"  (OK calls only: p50 {ok_ms['p50']:.2f} ms, p99 {ok_ms['p99']:.2f} ms)")
             lines += ["", "Latency histogram (ms, upper edge):"]
             widest = max(n for _, n in self.latencies.bins()) or 1
             for edge, n in self.latencies.bins():
@@ -412,7 +413,10 @@ def _image_payload(image: np.ndarray, encoding: str) -> np.ndarray | bytes:
 
     if encoding == "raw":
         return image
-    ext, params = (".png", [cv2.IMWRITE_PNG_COMPRESSION, 1]) if encoding == "png" else (".jpg", [cv2.IMWRITE_JPEG_QUALITY, 90])
+    if encoding == "png":
+        ext, params = ".png", [cv2.IMWRITE_PNG_COMPRESSION, 1]
+    else:
+        ext, params = ".jpg", [cv2.IMWRITE_JPEG_QUALITY, 90]
     ok, buf = cv2.imencode(ext, cv2.cvtColor(image, cv2.COLOR_RGB2BGR), params)
     if not ok:
         raise RuntimeError(f"could not encode a scene as {encoding}")
@@ -554,7 +558,7 @@ class ProgressLine:
         t_last, done_last = self._last
         rate = (done - done_last) / max(now - t_last, 1e-9)
         self._last = (now, done)
-        ms = lambda v: f"{1e3 * v:7.1f}" if math.isfinite(v) else "      -"  # noqa: E731
+        ms = lambda v: f"{1e3 * v:7.1f}" if math.isfinite(v) else "      -"
         elapsed = (now - self.report.start) if self.report.start else 0.0
         line = (f"[{elapsed:6.1f} s] sent {self.report.sent:6d}  done {done:6d}  rps {rate:6.1f}  "
                 f"p50 {ms(p50)} ms  p99 {ms(p99)} ms  errors {errors}")

@@ -65,7 +65,8 @@ class OnnxRefinerModel:
                 raise ModelError(f"model file {path} is missing")
             actual = hashlib.sha256(path.read_bytes()).hexdigest()
             if actual != expected:
-                raise ModelError(f"model file {path.name} fails its sha256 check (manifest {expected[:12]}…, file {actual[:12]}…)")
+                raise ModelError(f"model file {path.name} fails its sha256 check "
+                                 f"(manifest {expected[:12]}…, file {actual[:12]}…)")
         available = ort.get_available_providers()
         wanted = providers or ["CPUExecutionProvider"]
         unknown = [p for p in wanted if p not in available]

@@ -19,6 +19,7 @@ from service import __version__, convert
 from service.admission import AdmissionController, StreamSlots
 from service.catalog import ObjectCatalog
 from service.errors import Cancelled, DeadlineExceeded, InvalidArgument, ShuttingDown
+from service.logs import request_id
 from service.pipeline import RefinementPipeline, RefineTarget, StageTimes
 from service.telemetry import Telemetry
 
@@ -137,8 +138,6 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
         results, timings, n = self._run(context, self._decoder(request.image, request.camera), [target], iterations,
                                         request.return_trace, ["initial_pose"], passes, polish)
         r = results[0]
-        from service.logs import request_id  # noqa: PLC0415
-
         return pb.RefinePoseResponse(pose=convert.pose_to_proto(r.pose), trace=[convert.pose_to_proto(p) for p in r.trace],
                                      timings=timings, score=r.score, iterations_run=n, request_id=request_id.get(),
                                      model=self.model_name, passes_run=r.passes, polish_updates=r.polish_updates)
@@ -148,20 +147,21 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
         if not request.objects:
             raise InvalidArgument("objects", "is empty: list at least one {object_id, initial_pose}")
         if len(request.objects) > self.limits.max_objects_per_request:
-            raise InvalidArgument("objects", f"{len(request.objects)} objects exceed the limit of {self.limits.max_objects_per_request}")
+            raise InvalidArgument("objects", f"{len(request.objects)} objects exceed the limit of "
+                                             f"{self.limits.max_objects_per_request}")
         targets, prefixes = [], []
         for i, obj in enumerate(request.objects):
             self._check_object(catalog, obj.object_id, f"objects[{i}].object_id")
             if not obj.HasField("initial_pose"):
                 raise InvalidArgument(f"objects[{i}].initial_pose", "is required")
-            targets.append(convert.target_from(obj.object_id, obj.initial_pose, f"objects[{i}].object_id", f"objects[{i}].initial_pose"))
+            targets.append(convert.target_from(obj.object_id, obj.initial_pose, f"objects[{i}].object_id",
+                                               f"objects[{i}].initial_pose"))
             prefixes.append(f"objects[{i}].initial_pose")
         iterations = self._iterations(request.iterations)
         passes = self._passes(request.passes)
         polish = self._polish_iterations(request)
         results, timings, n = self._run(context, self._decoder(request.image, request.camera), targets, iterations,
                                         request.return_trace, prefixes, passes, polish)
-        from service.logs import request_id  # noqa: PLC0415
 
         return pb.RefinePosesResponse(results=[convert.result_to_object(r) for r in results], timings=timings,
                                       iterations_run=n, request_id=request_id.get(), model=self.model_name)
@@ -222,7 +222,10 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
             if state is None:
                 raise InvalidArgument(f"message[{index}]", "the first message of a TrackPose stream must be a start")
             frame = msg.frame
-            pose0 = convert.pose_from_proto(frame.reset_pose, "frame.reset_pose") if frame.HasField("reset_pose") else state["pose"]
+            if frame.HasField("reset_pose"):
+                pose0 = convert.pose_from_proto(frame.reset_pose, "frame.reset_pose")
+            else:
+                pose0 = state["pose"]
             results, timings, n = self._run(context, self._decoder(frame.image, state["camera"]),
                                             [RefineTarget(state["object_id"], pose0)], state["iterations"], False,
                                             ["frame.reset_pose" if frame.HasField("reset_pose") else "tracked pose"],

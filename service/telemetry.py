@@ -22,14 +22,19 @@ class _LiveGauges:
     def collect(self):
         values = self._read()
         yield GaugeMetricFamily("gmflow_requests_in_flight", "Requests computing now", value=values.get("in_flight", 0))
-        yield GaugeMetricFamily("gmflow_requests_queued", "Admitted requests waiting for a worker", value=values.get("queued", 0))
+        yield GaugeMetricFamily("gmflow_requests_queued", "Admitted requests waiting for a worker",
+                                value=values.get("queued", 0))
         yield GaugeMetricFamily("gmflow_track_streams_open", "TrackPose streams open now (bounded by --max-streams)",
                                 value=values.get("streams_open", 0))
         yield GaugeMetricFamily("gmflow_ready", "1 when the model is loaded and warmed up", value=values.get("ready", 0))
-        yield GaugeMetricFamily("gmflow_mesh_cache_bytes", "Bytes held by the object mesh cache", value=values.get("cache_bytes", 0))
-        yield GaugeMetricFamily("gmflow_renderers", "GL renderers (one per worker thread that rendered, and one per thread that polished)", value=values.get("renderers", 0))
+        yield GaugeMetricFamily("gmflow_mesh_cache_bytes", "Bytes held by the object mesh cache",
+                                value=values.get("cache_bytes", 0))
+        yield GaugeMetricFamily("gmflow_renderers",
+                                "GL renderers (one per worker thread that rendered, and one per thread that polished)",
+                                value=values.get("renderers", 0))
         yield CounterMetricFamily("gmflow_mesh_cache_hits", "Object mesh cache hits", value=values.get("cache_hits", 0))
-        yield CounterMetricFamily("gmflow_mesh_cache_misses", "Object mesh cache misses (mesh loads)", value=values.get("cache_misses", 0))
+        yield CounterMetricFamily("gmflow_mesh_cache_misses", "Object mesh cache misses (mesh loads)",
+                                  value=values.get("cache_misses", 0))
 
 
 class Telemetry:
@@ -45,8 +50,8 @@ class Telemetry:
                                buckets=STAGE_BUCKETS, registry=r)
         self.refined = Counter("gmflow_refined_objects", "Objects refined", registry=r)
         self.iterations = Counter("gmflow_iterations", "Refinement iterations run", registry=r)
-        self.score = Histogram("gmflow_score", "Quality score of returned poses", buckets=(0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0),
-                               registry=r)
+        self.score = Histogram("gmflow_score", "Quality score of returned poses",
+                               buckets=(0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0), registry=r)
 
     def attach_live(self, read: Callable[[], dict[str, float]]) -> None:
         self.registry.register(_LiveGauges(read))

@@ -7,6 +7,7 @@ import os
 import pytest
 from hypothesis import settings
 
+from service.catalog import ObjectCatalog
 from tests.support import DEMO_OBJECTS, ServerProcess, model_dir
 
 # Reproducible property tests in CI: the same examples every run (a found failure is fixed,
@@ -21,8 +22,6 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 
 @pytest.fixture(scope="session")
 def demo_catalog():
-    from service.catalog import ObjectCatalog
-
     return ObjectCatalog(DEMO_OBJECTS)
 
 

@@ -102,7 +102,8 @@ def test_the_normal_equations_equal_those_of_the_explicit_jacobian(demo_catalog,
     J = explicit_jacobian(problem, start, cache)
     H, g = problem.normal_equations(start, cache, residual)
     np.testing.assert_allclose(H, J.T @ J, rtol=1e-9, atol=1e-9 * np.abs(J.T @ J).max())
-    np.testing.assert_allclose(g, J.T @ residual.reshape(-1), rtol=1e-9, atol=1e-9 * np.abs(J.T @ residual.reshape(-1)).max())
+    gradient = J.T @ residual.reshape(-1)
+    np.testing.assert_allclose(g, gradient, rtol=1e-9, atol=1e-9 * np.abs(gradient).max())
     assert (cache[2] == 0).any()  # the flat cells carry no gradient
 
 

@@ -15,6 +15,8 @@ import pytest
 
 from model_export import bop
 from model_export.data import ShardDataset
+from model_export.evaluation.config import EvalConfig
+from model_export.evaluation.report import evaluate
 from model_export.synth import SCENE_DEPTH_KEY, SHARD_KEYS, decode_scene_depth
 from service import geometry as geo
 from service.catalog import ObjectCatalog
@@ -298,9 +300,6 @@ def test_command_line_writes_shards_from_a_results_csv(tiny_bop, dataset, tmp_pa
 
 def test_evaluate_scores_bop_shards_with_the_datasets_meshes(tiny_bop, dataset, tmp_path):
     """VSD on BOP shards needs the models folder (``--meshes``); without it the report says so."""
-    from model_export.evaluation.config import EvalConfig
-    from model_export.evaluation.report import evaluate
-
     root, _ = tiny_bop
     instances = list(dataset.instances())
     bop.write_shards(dataset, instances, bop.noisy_initial_poses(instances, seed=8), tmp_path / "shards",

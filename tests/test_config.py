@@ -10,6 +10,7 @@ import pytest
 from gmflow.v1 import refiner_pb2 as pb
 from gmflow.v1 import refiner_pb2_grpc as pb_grpc
 from service.config import REPO_ROOT, ServerConfig, add_arguments, config_from
+from service.server import create_server
 from tests.support import ServerProcess
 
 
@@ -84,8 +85,6 @@ def test_malformed_flags_are_usage_errors():
 
 @pytest.mark.parametrize("default_passes, max_passes", [(0, 4), (5, 4), (1, 0)])
 def test_passes_outside_one_to_the_maximum_are_refused_at_startup(default_passes, max_passes):
-    from service.server import create_server  # noqa: PLC0415
-
     cfg = ServerConfig(port=0, metrics_port=-1, default_passes=default_passes, max_passes=max_passes)
     with pytest.raises(ValueError, match="--default-passes"):
         create_server(cfg)
@@ -93,8 +92,6 @@ def test_passes_outside_one_to_the_maximum_are_refused_at_startup(default_passes
 
 @pytest.mark.parametrize("default_polish, max_polish", [(4, 3), (1, 0)])
 def test_a_polish_default_above_the_maximum_is_refused_at_startup(default_polish, max_polish):
-    from service.server import create_server  # noqa: PLC0415
-
     cfg = ServerConfig(port=0, metrics_port=-1, default_polish_iterations=default_polish,
                        max_polish_iterations=max_polish)
     with pytest.raises(ValueError, match="--default-polish-iterations"):
@@ -102,8 +99,6 @@ def test_a_polish_default_above_the_maximum_is_refused_at_startup(default_polish
 
 
 def test_an_unknown_pose_readout_is_refused_at_startup():
-    from service.server import create_server  # noqa: PLC0415
-
     with pytest.raises(ValueError, match="--pose-readout: pose readout 'ouija'"):
         create_server(ServerConfig(port=0, metrics_port=-1, pose_readout="ouija"))
 

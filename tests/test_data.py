@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from model_export.data import ShardDataset, shard_folders
-from model_export.synth import SHARD_KEYS
+from model_export.synth import SHARD_KEYS, SynthConfig, write_shard
 
 
 def write_fake_shard(folder: Path, index: int, size: int, first_id: int) -> None:
@@ -74,8 +74,6 @@ def test_a_half_written_shard_is_skipped_until_it_is_complete(tmp_path):
 
 def test_shards_are_written_atomically(tmp_path):
     """``write_shard`` renames a finished file into place: no ``shard_*.npz`` is ever partial."""
-    from model_export.synth import SynthConfig, write_shard
-
     path = write_shard((SynthConfig(crop_size=32, num_shapes=2), 1, 0, 1, str(tmp_path), False))
     assert Path(path).name == "shard_00000.npz" and len(ShardDataset(tmp_path)) == 1
     assert not list(tmp_path.glob("*.tmp"))

@@ -14,10 +14,11 @@ import tomllib
 from dataclasses import fields
 from pathlib import Path
 
+import grpc
 import pytest
 import yaml
 
-from gmflow.v1 import refiner_pb2
+from gmflow.v1 import refiner_pb2, refiner_pb2_grpc
 from service.config import ServerConfig, config_from
 from tests.support import REPO_ROOT, closed_port, make_scenes, refine_request, run_healthprobe, scrape_metrics
 
@@ -394,10 +395,6 @@ def test_grafana_provisioning_points_at_the_dashboard_and_datasource(compose):
 def test_dashboard_queries_name_metrics_the_server_exports(server, demo_catalog):
     """Every gmflow_/grpc_ metric the dashboard plots exists on a live server's endpoint
     (the envoy_ ones are checked against a live Envoy in tests/test_envoy.py)."""
-    import grpc  # noqa: PLC0415
-
-    from gmflow.v1 import refiner_pb2_grpc  # noqa: PLC0415
-
     (scene,) = make_scenes(demo_catalog, 1, seed=3)
     with grpc.insecure_channel(server.target) as channel:
         refiner_pb2_grpc.PoseRefinerStub(channel).RefinePose(refine_request(scene, iterations=1), timeout=60)

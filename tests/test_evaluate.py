@@ -14,8 +14,9 @@ from model_export.evaluation.config import EvalConfig
 from model_export.evaluation.loop import SampleErrors, with_true_depth
 from model_export.evaluation.objects import ProceduralObjects, VsdScorer
 from model_export.evaluation.report import WORSE_MARGIN_D, evaluate, markdown, summarize
-from model_export.evaluation.shards import APPEARANCE_CLASSES, ShardArrays, load_benchmark, shard_symmetries
+from model_export.evaluation.shards import ShardArrays, load_benchmark, shard_symmetries
 from model_export.synth import SCENE_DEPTH_KEY, decode_scene_depth, synth_v1_config, write_shard
+from model_export.textures import APPEARANCE_CLASSES
 from service import metrics
 from service.geometry import make_pose
 from tests.support import model_dir

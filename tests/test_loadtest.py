@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from prometheus_client.parser import text_string_to_metric_families
 
 from gmflow.v1 import refiner_pb2 as pb
 from service.cli import main as cli_main
@@ -189,8 +190,6 @@ def test_open_loop_latency_counts_from_the_intended_send_time():
 
 
 def _metric(server, name: str, **labels: str) -> float:
-    from prometheus_client.parser import text_string_to_metric_families
-
     text = urllib.request.urlopen(server.metrics_url, timeout=10).read().decode()
     total = 0.0
     for family in text_string_to_metric_families(text):

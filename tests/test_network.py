@@ -15,8 +15,11 @@ import torch.nn.functional as F
 
 from model_export import network as net
 from model_export import torch_geometry as tg
-from model_export.losses import sequence_loss
-from model_export.train import POSE_HEAD_GRID_WEIGHT, load_initial_weights, resize_grid_weight
+from model_export.data import ShardDataset
+from model_export.losses import nearest_symmetric_pose, sequence_loss
+from model_export.synth import SynthConfig, write_shard
+from model_export.train import (POSE_HEAD_GRID_WEIGHT, TrainConfig, load_checkpoint, load_initial_weights, main,
+                                resize_grid_weight, resolve_device, train)
 
 BATCH = 2
 
@@ -328,7 +331,7 @@ def test_resized_grid_weight_keeps_the_response_to_a_uniform_grid_from_two_to_th
     resized = resize_grid_weight(weight, channels, channels * 3 * 3)
     assert resized.shape == (7, channels * 9)
     per_channel = torch.randn(channels)
-    uniform = lambda cells: per_channel[:, None, None].expand(channels, cells, cells).reshape(-1)  # noqa: E731
+    uniform = lambda cells: per_channel[:, None, None].expand(channels, cells, cells).reshape(-1)
     torch.testing.assert_close(resized @ uniform(3), weight @ uniform(2), atol=1e-5, rtol=1e-5)
     with pytest.raises(ValueError, match="square grid"):
         resize_grid_weight(weight, channels, channels * 7)
@@ -341,9 +344,6 @@ def test_resized_grid_weight_keeps_the_response_to_a_uniform_grid_from_two_to_th
 def tiny_batch(tmp_path_factory, cfg) -> dict[str, torch.Tensor]:
     """Two rendered synthetic samples at the tiny input size, through the trainer's data path
     (a shard written by ``write_shard`` and read back by ``ShardDataset``)."""
-    from model_export.data import ShardDataset
-    from model_export.synth import SynthConfig, write_shard
-
     out = tmp_path_factory.mktemp("shard")
     synth_cfg = SynthConfig(crop_size=cfg.input_size, num_shapes=2)
     write_shard((synth_cfg, 123, 0, 2, str(out), False))
@@ -351,8 +351,6 @@ def tiny_batch(tmp_path_factory, cfg) -> dict[str, torch.Tensor]:
 
 
 def test_one_optimisation_step_reduces_the_loss(cfg, tiny_batch):
-    from model_export.train import TrainConfig
-
     torch.manual_seed(11)
     model = net.build_model(cfg)
     tc = TrainConfig()
@@ -388,9 +386,6 @@ def test_gmc_global_vector_is_a_convex_combination_of_unit_rows(cfg, coarse):
 
 
 def test_training_refuses_shards_rendered_at_another_crop_size(cfg, tmp_path):
-    from model_export.synth import SynthConfig, write_shard
-    from model_export.train import TrainConfig, train
-
     shards = tmp_path / "shards"
     shards.mkdir()
     write_shard((SynthConfig(crop_size=cfg.input_size, num_shapes=2), 5, 0, 1, str(shards), False))
@@ -404,8 +399,6 @@ def test_sequence_loss_trains_towards_the_symmetric_copy_nearest_the_initial_pos
     """With a ``symmetries`` key (BOP shards) the loss targets ``nearest_symmetric_pose``: identity
     padding changes nothing, and an object whose flipped copy lies nearest the initial pose is
     scored against that copy (pose and flow terms alike)."""
-    from model_export.losses import nearest_symmetric_pose
-
     torch.manual_seed(3)
     model = net.build_model(cfg)
     b = dict(tiny_batch)
@@ -428,8 +421,6 @@ def test_sequence_loss_trains_towards_the_symmetric_copy_nearest_the_initial_pos
 
 
 def test_training_cli_refuses_a_misspelt_boolean(capsys):
-    from model_export.train import main
-
     with pytest.raises(SystemExit):
         main(["--bf16", "flase", "--steps", "0"])
     assert "--bf16: not a boolean: 'flase'" in capsys.readouterr().err
@@ -439,9 +430,6 @@ def test_training_runs_checkpoints_and_resumes_on_the_cpu(cfg, tmp_path, capsys)
     """A few steps of the real loop on a tiny shard: the metrics log gets a row every
     ``log_every`` steps (validation every ``val_every``, with its checkpoint), ``last.pt``
     holds the step, and a second run with more steps resumes from it instead of restarting."""
-    from model_export.synth import SynthConfig, write_shard
-    from model_export.train import TrainConfig, load_checkpoint, train
-
     shards = tmp_path / "shards"
     shards.mkdir()
     write_shard((SynthConfig(crop_size=cfg.input_size, num_shapes=2), 5, 0, 4, str(shards), False))
@@ -464,8 +452,6 @@ def test_training_runs_checkpoints_and_resumes_on_the_cpu(cfg, tmp_path, capsys)
 
 
 def test_training_device_is_checked_by_name():
-    from model_export.train import resolve_device
-
     assert resolve_device("cpu") == torch.device("cpu")
     if not torch.cuda.is_available():
         assert resolve_device("auto") == torch.device("cpu")

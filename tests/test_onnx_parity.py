@@ -25,6 +25,7 @@ import numpy as np
 import pytest
 import torch
 
+from model_export import torch_geometry as tg
 from model_export.export import export
 from model_export.network import GMFlow, RefinementOutput
 from model_export.train import model_from_checkpoint, save_untrained_checkpoint
@@ -218,8 +219,6 @@ def test_the_moving_pose_head_really_moves_the_pose(moving_pair, demo_catalog, s
 def test_pipeline_geometry_input_matches_the_torch_twin(models, demo_catalog, scenes):
     """The encoder's render geometry that the service computes in numpy is what training
     computes in torch from the same depth."""
-    from model_export import torch_geometry as tg
-
     scene = scenes[3]
     _, model, renderers = run_pipeline(models, demo_catalog, scene, 1)
     depth = torch.from_numpy(np.stack([r.depth for _, r in renderers.renders]))

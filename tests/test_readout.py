@@ -4,11 +4,16 @@ from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import replace
 
 import cv2
 import numpy as np
 import pytest
 
+from model_export.evaluation.config import EvalConfig
+from model_export.evaluation.refiners import OnnxGMFlow, make_refiner
+from model_export.evaluation.shards import load_benchmark
+from model_export.synth import synth_v1_config, write_shard
 from service import geometry as geo
 from service.errors import ModelError
 from service.model import OnnxRefinerModel
@@ -191,9 +196,6 @@ def test_the_shipped_models_name_their_readout(name, readout):
 
 
 def test_evaluate_refuses_a_readout_where_there_is_no_loop():
-    from model_export.evaluation.config import EvalConfig
-    from model_export.evaluation.refiners import make_refiner
-
     for method in ("init", "classical"):
         with pytest.raises(ValueError, match="--pose-readout"):
             make_refiner(EvalConfig(method=method, pose_readout="flow_pnp"))
@@ -203,12 +205,6 @@ def test_the_readout_changes_what_is_reported_not_the_loop(tmp_path):
     """Through the evaluation on a tiny synth set: step 1 reports the head's pose under every
     readout (the loop is driven by the head); later steps differ, and each result is scored
     for the pose it reports."""
-    from dataclasses import replace
-
-    from model_export.evaluation.refiners import OnnxGMFlow
-    from model_export.evaluation.shards import load_benchmark
-    from model_export.synth import synth_v1_config, write_shard
-
     size = json.loads((model_dir() / "manifest.json").read_text())["input_size"]
     write_shard((replace(synth_v1_config(), num_shapes=2, crop_size=size), 99, 0, 4, str(tmp_path), False))
     data = load_benchmark(tmp_path)
@@ -232,12 +228,6 @@ def test_the_readout_changes_what_is_reported_not_the_loop(tmp_path):
 def test_the_score_drops_where_the_image_does_not_show_the_object(tmp_path):
     """The same renders refined against their crops and against noise: where nothing in the
     image confirms the object, the score falls to ~0 whatever the flow agrees with."""
-    from dataclasses import replace
-
-    from model_export.evaluation.refiners import OnnxGMFlow
-    from model_export.evaluation.shards import load_benchmark
-    from model_export.synth import synth_v1_config, write_shard
-
     size = json.loads((model_dir() / "manifest.json").read_text())["input_size"]
     write_shard((replace(synth_v1_config(), num_shapes=2, crop_size=size), 98, 0, 4, str(tmp_path), False))
     batch = {k: v for k, v in load_benchmark(tmp_path).items() if k != "_shards"}

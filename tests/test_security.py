@@ -5,6 +5,7 @@ and mTLS refuses clients without a valid certificate."""
 from __future__ import annotations
 
 import json
+import pickle
 import shutil
 import struct
 import zlib
@@ -142,8 +143,6 @@ class _CreatesFileWhenUnpickled:
 
 
 def test_load_checkpoint_refuses_a_malicious_pickle(tmp_path):
-    import pickle  # noqa: PLC0415
-
     import torch  # noqa: PLC0415 - the training extra, installed with the test tools
 
     from model_export.train import load_checkpoint  # noqa: PLC0415

@@ -186,7 +186,8 @@ def test_more_passes_render_again_and_continue_the_trace(stub, scenes, demo_cata
         object_id, gt = scene.object_ids[0], scene.poses_gt[0]
         one_pass.append(pose_error(demo_catalog, object_id, pose_array(single.pose), gt))
         three_pass.append(pose_error(demo_catalog, object_id, pose_array(resp.pose), gt))
-    print(f"\nADD(-S) mm, 1 pass {np.round(1e3 * np.array(one_pass), 1)}, 3 passes {np.round(1e3 * np.array(three_pass), 1)}")
+    print(f"\nADD(-S) mm, 1 pass {np.round(1e3 * np.array(one_pass), 1)}, "
+          f"3 passes {np.round(1e3 * np.array(three_pass), 1)}")
     assert np.median(three_pass) < np.median(one_pass)
 
     many = stub.RefinePoses(pb.RefinePosesRequest(image=image_message(scenes[0].image), camera=camera_message(scenes[0].K),

@@ -75,7 +75,8 @@ def workload(demo_catalog) -> list[tuple[str, object]]:
     kinds: list[tuple[str, object]] = [("RefinePose", refine_request(s)) for s in singles]
     kinds.append(("RefinePoses", pb.RefinePosesRequest(
         image=image_message(pair.image), camera=camera_message(pair.K),
-        objects=[pb.ObjectPose(object_id=o, initial_pose=pose_message(p)) for o, p in zip(pair.object_ids, pair.poses_init)])))
+        objects=[pb.ObjectPose(object_id=o, initial_pose=pose_message(p))
+                 for o, p in zip(pair.object_ids, pair.poses_init)])))
     start = pb.TrackPoseRequest(start=pb.TrackStart(object_id=singles[0].object_ids[0], camera=camera_message(singles[0].K),
                                                     initial_pose=pose_message(singles[0].poses_init[0])))
     frames = [pb.TrackPoseRequest(frame=pb.TrackFrame(image=image_message(singles[0].image), frame_id=i)) for i in range(2)]

@@ -14,8 +14,14 @@ import numpy as np
 import pytest
 
 from model_export import figures, sweeps
+from model_export.evaluation.shards import load_benchmark
+from model_export.shapes import make_shape
 from model_export.synth import write_shard
+from service import geometry as geo
 from service import metrics
+from service.model import OnnxRefinerModel
+from service.overlay import silhouette
+from service.pipeline import RefinementPipeline, RefineTarget, prepare_rendered
 from tests.support import model_dir
 
 RESULTS_TEMPLATE = Path(__file__).resolve().parents[1] / "docs" / "results.md"
@@ -54,8 +60,6 @@ def noise_sets(tmp_path_factory, crop_size) -> list[Path]:
 
 
 def load(folder: Path) -> dict[str, np.ndarray]:
-    from model_export.evaluation.shards import load_benchmark
-
     return load_benchmark(folder)
 
 
@@ -224,9 +228,6 @@ def test_noise_recall_equals_a_direct_computation_per_sigma(swept, noise_sets) -
 
 def test_iteration_sweep_follows_the_pipelines_trace(swept, tiny_set) -> None:
     """Column N of the learned method's errors is the pose after N steps of the service loop."""
-    from service.model import OnnxRefinerModel
-    from service.pipeline import RefinementPipeline, RefineTarget, prepare_rendered
-
     opts, specs, results = swept
     data = load(tiny_set)
     pipeline = RefinementPipeline(OnnxRefinerModel(model_dir(), intra_op_threads=1), None, None)
@@ -361,13 +362,8 @@ def test_qualitative_figure_on_the_tiny_set(tiny_set, tmp_path) -> None:
 def test_warping_the_render_with_the_true_pose_flow_lands_on_the_true_silhouette(tiny_set) -> None:
     """The figure's reconstruction: the render at P0 moved by the flow of the true pose covers
     the object's silhouette at the true pose (not the render's own, at P0)."""
-    from model_export.shapes import make_shape
-    from service import geometry as geo
-    from service.overlay import silhouette
-    from service.pipeline import RefineTarget, prepare_rendered
-
     data = load(tiny_set)
-    iou = lambda a, b: (a & b).sum() / max((a | b).sum(), 1)  # noqa: E731
+    iou = lambda a, b: (a & b).sum() / max((a | b).sum(), 1)
     warped_iou, render_iou = [], []
     for i in range(len(data["diameter"])):
         K, pose_gt = data["K_crop"][i].astype(np.float64), data["pose_gt"][i].astype(np.float64)

@@ -7,6 +7,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+
 @dataclass
 class EvalConfig:
     data: str = "data/synth-v1"

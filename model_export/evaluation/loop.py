@@ -7,6 +7,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from tqdm import tqdm
 
 from model_export.evaluation.config import EvalConfig
 from model_export.evaluation.objects import VsdScorer, object_source
@@ -49,8 +50,6 @@ def with_true_depth(pose: np.ndarray, pose_gt: np.ndarray) -> np.ndarray:
 
 
 def run(cfg: EvalConfig, progress: bool = True) -> SampleErrors:
-    from tqdm import tqdm  # noqa: PLC0415
-
     data = load_benchmark(cfg.data, cfg.limit)
     n_max = max(cfg.columns().values())  # poses per sample after the initial one
     n = len(data["diameter"])

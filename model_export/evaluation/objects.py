@@ -3,13 +3,18 @@ or a BOP models folder), the catalog view of them that the pipeline renders from
 
 from __future__ import annotations
 
+from functools import lru_cache
 from types import SimpleNamespace
 
 import numpy as np
 
 from model_export.evaluation.config import EvalConfig
 from model_export.evaluation.shards import shard_symmetries
+from model_export.shapes import ShapeCache
+from model_export.synth_v2 import make_generated_object
 from service import metrics
+from service.catalog import ObjectCatalog
+from service.rendering import Renderer, SceneItem
 
 VSD_DELTA_M = 0.015  # BOP19's visibility tolerance
 
@@ -18,8 +23,6 @@ class ProceduralObjects:
     """Objects of synthetic sets: the mesh rebuilt from its seed (deterministic), no symmetries."""
 
     def __init__(self, max_meshes: int = 64) -> None:
-        from model_export.shapes import ShapeCache  # noqa: PLC0415
-
         self.shapes = ShapeCache(max_meshes)
 
     def mesh(self, object_id: int) -> object:
@@ -34,10 +37,6 @@ class GeneratedObjects:
     object seed the shards store as ``shape_seed`` (``synth_v2.make_generated_object``)."""
 
     def __init__(self, max_objects: int = 64) -> None:
-        from functools import lru_cache  # noqa: PLC0415
-
-        from model_export.synth_v2 import make_generated_object  # noqa: PLC0415
-
         self._object = lru_cache(maxsize=max_objects)(make_generated_object)
 
     def mesh(self, object_id: int) -> object:
@@ -51,8 +50,6 @@ class CatalogObjects:
     """Objects of BOP sets: the dataset's models folder, symmetries at bop_toolkit's step."""
 
     def __init__(self, models_dir: str) -> None:
-        from service.catalog import ObjectCatalog  # noqa: PLC0415
-
         self.catalog = ObjectCatalog(models_dir)
 
     def mesh(self, object_id: int) -> object:
@@ -89,14 +86,10 @@ class VsdScorer:
     depth renders of the object at the estimated and the true pose in the full image."""
 
     def __init__(self, objects: ProceduralObjects | GeneratedObjects | CatalogObjects, width: int, height: int) -> None:
-        from service.rendering import Renderer  # noqa: PLC0415
-
         self.objects = objects
         self.renderer = Renderer(width, height)
 
     def _depth(self, object_id: int, pose: np.ndarray, K: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-        from service.rendering import SceneItem  # noqa: PLC0415
-
         item = SceneItem(object_id, self.objects.mesh(object_id), pose)
         return self.renderer.render([item], K, *size, depth_only=True).depth
 
@@ -113,7 +106,8 @@ class VsdScorer:
         self.renderer.close()
 
 
-def object_source(cfg: EvalConfig, data: dict[str, np.ndarray]) -> ProceduralObjects | GeneratedObjects | CatalogObjects | None:
+def object_source(cfg: EvalConfig,
+                  data: dict[str, np.ndarray]) -> ProceduralObjects | GeneratedObjects | CatalogObjects | None:
     """Where meshes and symmetries come from: ``--meshes`` if given, procedural shapes for
     synthetic sets, none for BOP sets without ``--meshes`` (no VSD then)."""
     if cfg.meshes:

@@ -8,6 +8,7 @@ import numpy as np
 
 from model_export.evaluation.report import visibility_masks
 
+
 def probe_parser(doc: str) -> argparse.ArgumentParser:
     """The flags every ``research/probes/*_probe.py`` shares (model, benchmark shards, N, first samples
     only, ORT threads); the description is the first line of ``doc``."""

@@ -9,10 +9,14 @@ from typing import Protocol
 
 import numpy as np
 
+from model_export.classical import ShardClassicalRefiner
 from model_export.evaluation.config import EvalConfig
 from model_export.evaluation.objects import BenchmarkObjects, CatalogObjects, GeneratedObjects, ProceduralObjects
 from model_export.evaluation.shards import ShardArrays
-from service.pipeline import RefineTarget, prepare_rendered
+from service.model import OnnxRefinerModel
+from service.pipeline import RefinementPipeline, RefineTarget, object_score, prepare_rendered
+from service.rendering import RendererPool
+
 
 class BatchRefiner(Protocol):
     def refine(self, batch: dict[str, np.ndarray], iterations: int) -> tuple[list[np.ndarray], np.ndarray]:
@@ -23,9 +27,6 @@ class OnnxGMFlow:
     """The service's ONNX loop on benchmark crops."""
 
     def __init__(self, model_dir: str, threads: int, pose_readout: str = "") -> None:
-        from service.model import OnnxRefinerModel  # noqa: PLC0415
-        from service.pipeline import RefinementPipeline  # noqa: PLC0415
-
         self.model = OnnxRefinerModel(model_dir, intra_op_threads=threads)
         # Crops and renders come with the benchmark: no catalog or renderer needed.
         self.pipeline = RefinementPipeline(self.model, catalog=None, renderers=None, pose_readout=pose_readout or None)
@@ -52,10 +53,9 @@ class OnnxGMFlowPasses(OnnxGMFlow):
     classical polish.  ``refine`` returns the pose after each pass (each of ``steps``
     iterations) and after the polish instead of after each iteration."""
 
-    def __init__(self, model_dir: str, threads: int, steps: int, objects: "ProceduralObjects | GeneratedObjects | CatalogObjects",
-                 polish: int = 0, pose_readout: str = "") -> None:
-        from service.rendering import RendererPool  # noqa: PLC0415
-
+    def __init__(self, model_dir: str, threads: int, steps: int,
+                 objects: "ProceduralObjects | GeneratedObjects | CatalogObjects", polish: int = 0,
+                 pose_readout: str = "") -> None:
         super().__init__(model_dir, threads, pose_readout)
         self.steps = steps
         self.polish_iterations = polish
@@ -105,8 +105,6 @@ class TorchGMFlow:
         self.stride = 8
 
     def refine(self, batch: dict[str, np.ndarray], iterations: int) -> tuple[list[np.ndarray], np.ndarray]:
-        from service.pipeline import object_score  # noqa: PLC0415
-
         t = self.torch
         with t.no_grad():
             image = lambda k: t.from_numpy(batch[k]).permute(0, 3, 1, 2).float()
@@ -129,7 +127,8 @@ class InitialPoses:
         return [pose] * iterations, np.zeros(len(pose))
 
 
-def make_refiner(cfg: EvalConfig, objects: "ProceduralObjects | GeneratedObjects | CatalogObjects | None" = None) -> BatchRefiner:
+def make_refiner(cfg: EvalConfig,
+                 objects: "ProceduralObjects | GeneratedObjects | CatalogObjects | None" = None) -> BatchRefiner:
     if cfg.full_image_passes and (cfg.method != "gmflow" or cfg.backend != "onnx"):
         raise ValueError("--passes and --polish apply to --method gmflow --backend onnx (the service's loop) only")
     if cfg.pose_readout and (cfg.method != "gmflow" or cfg.backend != "onnx"):
@@ -137,8 +136,6 @@ def make_refiner(cfg: EvalConfig, objects: "ProceduralObjects | GeneratedObjects
     if cfg.method == "init":
         return InitialPoses()
     if cfg.method == "classical":
-        from model_export.classical import ShardClassicalRefiner  # noqa: PLC0415
-
         return ShardClassicalRefiner()
     if cfg.backend == "onnx" and cfg.full_image_passes:
         if objects is None:

@@ -8,10 +8,11 @@ from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
+from scipy.stats import rankdata
 
 from model_export.evaluation.config import EvalConfig, pose_readout_of
 from model_export.evaluation.loop import SampleErrors, run
-from model_export.evaluation.shards import APPEARANCE_CLASSES
+from model_export.textures import APPEARANCE_CLASSES  # what a shard's int8 "appearance_class" indexes
 from service import metrics
 
 VISIBILITY_BINS = (("visib>=0.7", 0.7, 1.01), ("visib 0.4-0.7", 0.4, 0.7), ("visib<0.4", 0.0, 0.4))
@@ -45,8 +46,6 @@ def worse_than_initial(err: SampleErrors, columns: dict[str, int], groups: dict[
 
 def auroc(scores: np.ndarray, positive: np.ndarray) -> float:
     """Area under the ROC curve of ``scores`` for ``positive`` (Mann-Whitney U / n_pos n_neg)."""
-    from scipy.stats import rankdata  # noqa: PLC0415
-
     pos, neg = int(positive.sum()), int((~positive).sum())
     if pos == 0 or neg == 0:
         return float("nan")

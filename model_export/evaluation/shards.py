@@ -13,7 +13,6 @@ EVAL_KEYS = ("target", "source", "source_depth", "K_crop", "K", "pose_init", "po
              "visib_fract", "shape_seed")
 OPTIONAL_EVAL_KEYS = ("symmetries", "bop_obj_id", "symmetric", "appearance_class", "generator")  # loaded when the first
 # shard has them; the scene depth and the full images are read one shard at a time (ShardArrays)
-APPEARANCE_CLASSES = ("textured", "weak", "flat")  # what a shard's int8 "appearance_class" indexes
 
 
 def load_benchmark(folder: str | Path, limit: int = 0) -> dict[str, np.ndarray]:

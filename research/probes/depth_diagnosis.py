@@ -83,7 +83,7 @@ def main() -> None:
         prepared = prepare_rendered(RefineTarget(str(int(data["shape_seed"][i])), pose0),
                                     data["K_crop"][i].astype(np.float64), data["target"][i], data["source"][i],
                                     data["source_depth"][i])
-        nchw = lambda a: a[None].transpose(0, 3, 1, 2).astype(np.float32)  # noqa: E731
+        nchw = lambda a: a[None].transpose(0, 3, 1, 2).astype(np.float32)
         state = model.encode(nchw(prepared.target_crop), nchw(prepared.render_rgb),
                              prepared.render_geometry[None].astype(np.float32))
         hidden0 = state["hidden"].copy()

@@ -7,7 +7,8 @@ refused by a guard, too few pixels) and, for the failures (ADD(-S) >= 0.1 d), th
 and depth errors (and the initial rotation error) and their confirmed cells, against those of
 the successes.
 
-``.venv/bin/python -m research.probes.occluded_failures_probe --model models/gmflow-small-256 --data data/held-occ-256 --cache /tmp/pd-occ.npz``
+``.venv/bin/python -m research.probes.occluded_failures_probe --model models/gmflow-small-256 --data data/held-occ-256 \
+--cache /tmp/pd-occ.npz``
 """
 
 from __future__ import annotations
@@ -45,9 +46,11 @@ def main(argv: list[str] | None = None) -> None:
         for j, (i, p) in enumerate(zip(idx, runner.prepared(batch))):
             if data["visib_fract"][i] >= 0.4:
                 continue
-            gt, points, diameter = batch["pose_gt"][j].astype(np.float64), batch["points"][j].astype(np.float64), batch["diameter"][j]
+            gt, points = batch["pose_gt"][j].astype(np.float64), batch["points"][j].astype(np.float64)
+            diameter = batch["diameter"][j]
             fit = cache["fit"][i]
-            confirmed = cell_render_target_ncc(p.projector, cache["flow"][i], p.render_rgb, p.target_crop) > VISIBLE_NCC_THRESHOLD
+            ncc = cell_render_target_ncc(p.projector, cache["flow"][i], p.render_rgb, p.target_crop)
+            confirmed = ncc > VISIBLE_NCC_THRESHOLD
             cells = cells_to_fit(confirmed)
             pixels = usable_pixels(p.projector, p.mask, p.render_rgb, cells, config.max_pixels)
             aligned = align_pose(p.projector, p.mask, p.render_rgb, p.target_crop, p.K_crop, fit, cells, config)

@@ -18,7 +18,8 @@ service's loop (the head drives it) this scores ADD(-S)-0.1d recall by visibilit
 The network runs once per sample; its outputs are cached (``--cache``) so variants rerun in
 seconds.  Settings are chosen on shards the model never trained on, then confirmed on synth-v1:
 
-``.venv/bin/python -m research.probes.photometric_depth_probe --model models/gmflow-small-256 --data data/train-occluded-256b --limit 200 --cache /tmp/pd-occ.npz``
+``.venv/bin/python -m research.probes.photometric_depth_probe --model models/gmflow-small-256 \
+--data data/train-occluded-256b --limit 200 --cache /tmp/pd-occ.npz``
 """
 
 from __future__ import annotations
@@ -27,7 +28,6 @@ import os
 import time
 from dataclasses import replace
 
-import cv2
 import numpy as np
 from tqdm import tqdm
 
@@ -135,7 +135,8 @@ def main(argv: list[str] | None = None) -> None:
         for j, (i, p) in enumerate(zip(idx, runner.prepared(batch))):
             gt, pts = batch["pose_gt"][j].astype(np.float64), batch["points"][j].astype(np.float64)
             fit = cache["fit"][i]
-            confirmed = cell_render_target_ncc(p.projector, cache["flow"][i], p.render_rgb, p.target_crop) > VISIBLE_NCC_THRESHOLD
+            ncc = cell_render_target_ncc(p.projector, cache["flow"][i], p.render_rgb, p.target_crop)
+            confirmed = ncc > VISIBLE_NCC_THRESHOLD
             cells = cells_to_fit(confirmed)
             started = time.perf_counter()
             poses = {"head": cache["head"][i], "fit": fit,

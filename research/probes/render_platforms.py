@@ -27,7 +27,9 @@ for size in (128, 256):
             r.render([SceneItem("1", obj.mesh, pose)], Ks, size, size, lighting=FIXED_LIGHTING)
         t = []
         for _ in range(60):
-            t0 = time.perf_counter(); r.render([SceneItem("1", obj.mesh, pose)], Ks, size, size, lighting=FIXED_LIGHTING); t.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            r.render([SceneItem("1", obj.mesh, pose)], Ks, size, size, lighting=FIXED_LIGHTING)
+            t.append(time.perf_counter() - t0)
         out[f"render_{size}_ms_median"] = round(1e3 * float(np.median(t)), 2)
 box = trimesh.creation.box(extents=(0.2, 0.2, 0.2))
 with Renderer(128, 128) as r:

@@ -62,14 +62,15 @@ def main() -> None:
     model = OnnxRefinerModel(args.model, intra_op_threads=args.threads)
     rows = {}
     with tempfile.TemporaryDirectory(prefix="textureless-") as tmp:
-        catalogs = {"textured": ObjectCatalog(args.objects), "flat": ObjectCatalog(flat_copy(args.objects, Path(tmp) / "flat"))}
+        catalogs = {"textured": ObjectCatalog(args.objects),
+                    "flat": ObjectCatalog(flat_copy(args.objects, Path(tmp) / "flat"))}
         renderers = RendererPool(model.spec.input_size, model.spec.input_size)
         for kind, catalog in catalogs.items():
             with Renderer(WIDTH, HEIGHT) as renderer:
                 # the same seeds for both catalogs: same objects, poses, lighting, background, starts
                 scenes = [make_scene(catalog, renderer, np.random.default_rng(args.seed + i)) for i in range(args.scenes)]
             add_d = lambda pose, s: add(pose, s.poses_gt[0], catalog.get(s.object_ids[0]).points) \
-                / catalog.get(s.object_ids[0]).info.diameter  # noqa: E731
+                / catalog.get(s.object_ids[0]).info.diameter
             initial = np.array([add_d(s.poses_init[0], s) for s in scenes])
             for readout in args.readouts:
                 pipeline = RefinementPipeline(model, catalog, renderers, pose_readout=readout)

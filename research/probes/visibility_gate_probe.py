@@ -11,7 +11,8 @@ over) by how well they separate right from wrong poses (AUROC), for the head's p
 the shipped gate's fit.  Thresholds are chosen on shards the model never trained on, then
 confirmed on synth-v1:
 
-``.venv/bin/python -m research.probes.visibility_gate_probe --model models/gmflow-small-256 --data data/train-occluded-256b --limit 400``
+``.venv/bin/python -m research.probes.visibility_gate_probe --model models/gmflow-small-256 \
+--data data/train-occluded-256b --limit 400``
 """
 
 from __future__ import annotations
