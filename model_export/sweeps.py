@@ -125,7 +125,9 @@ def parse_methods(methods: str, model: str, extra_models: Sequence[str], backend
         if not sep or not label or not folder:
             raise ValueError(f"--extra-model wants NAME=DIR, got {item!r}")
         if not (Path(folder) / "manifest.json").is_file():
-            missing.append({"label": label, "model": folder, "reason": "no exported model (not trained)"})
+            reason = (f"not exported: python -m model_export.export --checkpoint {folder}/checkpoint.pt --out {folder}"
+                      if (Path(folder) / "checkpoint.pt").is_file() else "no exported model (not trained)")
+            missing.append({"label": label, "model": folder, "reason": reason})
             continue
         specs.append(MethodSpec(label, "gmflow", folder, backend, cap(0), model_variant(folder), pose_readout))
     labels = [s.label for s in specs]

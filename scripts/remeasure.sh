@@ -9,7 +9,8 @@
 #
 # MODEL_DIR defaults to models/gmflow-small, ABLATIONS_DIR to models/ablations: the fine-tune
 # control (A0', the full model given the same extra steps as the ablations) in
-# gmflow-small-control, B0 in gmflow-small-nogmc, C0 in gmflow-small-noshape; a missing one is
+# gmflow-small-control, B0 in gmflow-small-nogmc, C0 in gmflow-small-noshape; their graphs are exported
+# from the stored float16 checkpoints when missing (models/ablations/README.md); a missing one is
 # reported as not trained.
 # Needs the dev venv (make venv-dev) and data/synth-v1; the sweep sets under data/sweeps/ are
 # generated on first use.  About 40 minutes on two cores with cached classical results; run it
@@ -26,6 +27,11 @@ EXTRA=(--extra-model "A0 +5k fine-tune (control)=$ABLATIONS/gmflow-small-control
        --extra-model "C0 no shape constraint (+5k fine-tune)=$ABLATIONS/gmflow-small-noshape")
 
 set -x
+for ablation in "$ABLATIONS"/gmflow-small-control "$ABLATIONS"/gmflow-small-nogmc "$ABLATIONS"/gmflow-small-noshape; do
+    if [ -f "$ablation/checkpoint.pt" ] && [ ! -f "$ablation/manifest.json" ]; then
+        "$PY" -m model_export.export --checkpoint "$ablation/checkpoint.pt" --out "$ablation"
+    fi
+done
 # the manifest's readout (eval-synth-v1, eval-synth-v1-passes3, beside the model) and the head's, under
 # the names docs/accuracy.md cites in $ARCHIVE: the passes and polish tables are the head readout's
 "$PY" -m model_export.evaluate --model "$MODEL" --data data/synth-v1 --threads 2
