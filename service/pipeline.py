@@ -24,13 +24,11 @@ from typing import Callable, Iterator, Sequence
 import numpy as np
 
 from service import geometry as geo
-from service.alignment import align_pose
 from service.catalog import ObjectCatalog
 from service.classical import ClassicalConfig, ClassicalRefiner, RigidObject, polish_config
 from service.errors import InvalidArgument
 from service.model import OnnxRefinerModel
-from service.readout import (FLOW_PNP_FIRST_STEP, GATED_READOUTS, cells_to_fit, check_readout, confirmed_cells,
-                             flow_pnp_pose)
+from service.readout import cells_to_fit, confirmed_cells, make_readout
 from service.rendering import FIXED_LIGHTING, RendererPool, SceneItem
 
 # Score = exp(-consistency / SCORE_SCALE_PX) x the share of rendered cells the image confirms:
@@ -110,7 +108,7 @@ class RefinementPipeline:
                  pose_readout: str | None = None) -> None:
         self.model = model
         # which pose each step reports (service.readout); None = the model manifest's
-        self.pose_readout = check_readout(pose_readout or model.spec.pose_readout)
+        self.readout = make_readout(pose_readout or model.spec.pose_readout)
         self.catalog = catalog
         self.renderers = renderers
         self.size = model.spec.input_size
@@ -119,6 +117,11 @@ class RefinementPipeline:
         self.polish_renderers = polish_renderers or RendererPool(self.polish_config.crop_size,
                                                                  self.polish_config.crop_size)
         self._polishers = threading.local()  # one ClassicalRefiner (renderer + DIS state) per thread
+
+    @property
+    def pose_readout(self) -> str:
+        """The readout's name (service.readout.READOUTS)."""
+        return self.readout.name
 
     def prepare(self, image: np.ndarray, K: np.ndarray, target: RefineTarget, times: StageTimes,
                 field_prefix: str = "initial_pose") -> PreparedObject:
@@ -264,7 +267,7 @@ class RefinementPipeline:
         traces: list[list[np.ndarray]] = [[] for _ in prepared]
         flow_inter = flow
         pose_flows: list[np.ndarray | None] = [None] * b  # coarse flow induced by the current pose
-        confirmed: list[np.ndarray | None] = [None] * b  # flow_pnp_visible: the cells the last step's image confirms
+        confirmed: list[np.ndarray | None] = [None] * b  # the cells the last reading's image confirms, if it needed them
         for k in range(iterations):
             check()
             with times.stage("step"):
@@ -277,12 +280,10 @@ class RefinementPipeline:
                     poses[i] = geo.apply_pose_update(poses[i], out["rot6d"][i], out["trans_update"][i], p.K_crop)
                     last = k == iterations - 1
                     if return_trace or last:
-                        # flow_pnp_visible fits the cells the image confirms; the score reuses the
-                        # last step's (other readouts: object_score finds them, in the score stage)
-                        fits = self.pose_readout in GATED_READOUTS and (last or k + 1 >= FLOW_PNP_FIRST_STEP)
-                        seen = confirmed_cells(p.projector, flow_inter[i], p.render_rgb, p.target_crop) if fits else None
-                        reported[i] = self._read_out(p, flow_inter[i], poses[i], k + 1, seen)
-                        confirmed[i] = seen
+                        # the score reuses the last reading's confirmed cells (where the readout
+                        # did not need them, object_score finds them, in the score stage)
+                        reading = self.readout.read(p, flow_inter[i], poses[i], k + 1, last)
+                        reported[i], confirmed[i] = reading.pose, reading.confirmed
                     if return_trace:
                         traces[i].append(reported[i].copy())
                     if self.model.spec.shape_constraint or last:
@@ -290,12 +291,10 @@ class RefinementPipeline:
                         pose_flows[i] = p.projector.coarse_flow(poses[i])
                     next_flow[i] = pose_flows[i].transpose(2, 0, 1) if self.model.spec.shape_constraint else flow_inter[i]
                 flow = next_flow
-            if self.pose_readout == "flow_pnp_visible_aligned" and k + 1 >= FLOW_PNP_FIRST_STEP and (
-                    return_trace or k == iterations - 1):
+            if self.readout.aligns(k + 1) and (return_trace or k == iterations - 1):
                 with times.stage("align"):
                     for i, p in enumerate(prepared):
-                        reported[i] = align_pose(p.projector, p.mask, p.render_rgb, p.target_crop, p.K_crop,
-                                                 reported[i], cells_to_fit(confirmed[i]))
+                        reported[i] = self.readout.align(p, reported[i], confirmed[i])
                         if return_trace:
                             traces[i][-1] = reported[i].copy()
         with times.stage("score"):
@@ -303,21 +302,12 @@ class RefinementPipeline:
             for i, p in enumerate(prepared):
                 if iterations:
                     # the head's reported pose has its flow already (the last projection)
-                    pose_flow = pose_flows[i] if self.pose_readout == "head" else None
+                    pose_flow = pose_flows[i] if self.readout.reports_head_pose else None
                     score, consistency = object_score(p, reported[i], flow_inter[i], confirmed[i], pose_flow)
                 else:
                     score, consistency = 0.0, float("nan")
                 results.append(RefinementResult(p.target.object_id, reported[i], traces[i], score, consistency))
         return results, times, iterations
-
-    def _read_out(self, p: PreparedObject, flow_inter: np.ndarray, head_pose: np.ndarray, step: int,
-                  confirmed: np.ndarray | None) -> np.ndarray:
-        """The pose that step ``step`` (1-based) reports (service.readout), before any alignment;
-        ``confirmed``: the cells the image confirms ((C,) bool; required for the gated readouts)."""
-        if self.pose_readout == "head" or step < FLOW_PNP_FIRST_STEP:
-            return head_pose.copy()
-        fit_cells = cells_to_fit(confirmed) if self.pose_readout in GATED_READOUTS else None
-        return flow_pnp_pose(p.projector, flow_inter, p.K_crop, head_pose, self.size, fit_cells)[0]
 
 
 def object_score(p: PreparedObject, pose: np.ndarray, flow_inter: np.ndarray, confirmed: np.ndarray | None = None,

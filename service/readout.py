@@ -26,14 +26,18 @@ itself more finely.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, ClassVar
+
 import cv2
 import numpy as np
 
 from service import geometry as geo
+from service.alignment import align_pose
 
-READOUTS = ("head", "flow_pnp", "flow_pnp_visible", "flow_pnp_visible_aligned")
-# the readouts that fit the confirmed cells (and so need the cell NCC at every reported step)
-GATED_READOUTS = ("flow_pnp_visible", "flow_pnp_visible_aligned")
+if TYPE_CHECKING:
+    from service.pipeline import PreparedObject
+
 # RANSAC inlier threshold as a share of the crop side: 4 px at 256², 2 px at 128² (one
 # coarse cell is 8 px; f_inter's L1 error is ~5-6 px at 256²).
 RANSAC_THRESHOLD_CROP_FRACTION = 1.0 / 64
@@ -43,13 +47,6 @@ FLOW_PNP_FIRST_STEP = 2  # 1-based: the first step whose pose flow_pnp reports
 VISIBLE_NCC_THRESHOLD = 0.7
 MIN_VISIBLE_CELLS = 24  # fewer confirmed cells: fit every cell, as flow_pnp does
 _REMAP_COLUMNS = 128  # cv2.remap wants maps under 32767 rows: sample M pixels as (M/128, 128)
-
-
-def check_readout(name: str) -> str:
-    """``name`` if it is one of READOUTS (else ValueError)."""
-    if name not in READOUTS:
-        raise ValueError(f"pose readout {name!r}: expected one of {', '.join(READOUTS)}")
-    return name
 
 
 def cell_render_target_ncc(projector: geo.CoarseFlowProjector, flow_inter: np.ndarray,
@@ -126,3 +123,123 @@ def flow_pnp_pose(projector: geo.CoarseFlowProjector, flow_inter: np.ndarray, K_
     if not np.isfinite(tvec).all() or tvec[2, 0] <= 1e-3:  # behind the camera: no pose
         return head_pose, 0.0
     return geo.make_pose(cv2.Rodrigues(rvec)[0], tvec[:, 0]), len(idx) / len(points)
+
+
+# ----------------------------------------------------------------------------- the readouts
+
+
+@dataclass(frozen=True)
+class Reading:
+    """What a readout reports for one object after one step."""
+
+    pose: np.ndarray  # 4x4 T_co, before any alignment
+    confirmed: np.ndarray | None = None  # (C,) bool: the cells the image confirms, where the readout needed them
+
+
+class Readout:
+    """Which pose a refinement step reports (the module docstring says why there are several).
+
+    The pipeline calls :meth:`read` for every object after every step it reports (each step
+    with a trace, else the last), then, where :meth:`aligns` says so, :meth:`align` on every
+    object of the batch (timed as its own stage).  The head's pose drives the loop whatever
+    the readout.  A new readout is one subclass registered with :func:`register` (here, above
+    READOUTS, or in a module this one imports).
+    """
+
+    name: ClassVar[str]
+    reports_head_pose: ClassVar[bool] = False  # True: the reported pose is the head's (its flow is known)
+
+    def read(self, p: PreparedObject, flow_inter: np.ndarray, head_pose: np.ndarray, step: int,
+             last: bool) -> Reading:
+        """The pose that step ``step`` (1-based; ``last``: the loop's last) reports for ``p``;
+        ``flow_inter`` (2, S/s, S/s) is the step's intermediate flow, ``head_pose`` the pose head's."""
+        raise NotImplementedError
+
+    def aligns(self, step: int) -> bool:
+        """Whether :meth:`align` refines step ``step``'s readings."""
+        return False
+
+    def align(self, p: PreparedObject, pose: np.ndarray, confirmed: np.ndarray | None) -> np.ndarray:
+        """``pose`` refined against the image (only called where :meth:`aligns`)."""
+        return pose
+
+
+_REGISTERED: dict[str, type[Readout]] = {}
+
+
+def register(readout: type[Readout]) -> type[Readout]:
+    """Class decorator: makes ``readout`` available under its ``name`` (READOUTS, the manifest,
+    ``--pose-readout``)."""
+    _REGISTERED[readout.name] = readout
+    return readout
+
+
+@register
+class HeadReadout(Readout):
+    """The pose head's pose, as the network was trained."""
+
+    name = "head"
+    reports_head_pose = True
+
+    def read(self, p, flow_inter, head_pose, step, last):
+        return Reading(head_pose.copy())
+
+
+@register
+class FlowPnPReadout(Readout):
+    """RANSAC PnP on every rendered cell's intermediate flow, from FLOW_PNP_FIRST_STEP on."""
+
+    name = "flow_pnp"
+
+    def read(self, p, flow_inter, head_pose, step, last):
+        if step < FLOW_PNP_FIRST_STEP:
+            return Reading(head_pose.copy())
+        return Reading(self.fit(p, flow_inter, head_pose, None))
+
+    @staticmethod
+    def fit(p: PreparedObject, flow_inter: np.ndarray, head_pose: np.ndarray, cells: np.ndarray | None) -> np.ndarray:
+        return flow_pnp_pose(p.projector, flow_inter, p.K_crop, head_pose, p.render_rgb.shape[0], cells)[0]
+
+
+@register
+class VisibleFlowPnPReadout(FlowPnPReadout):
+    """:class:`FlowPnPReadout` on the cells the image confirms (every cell where too few are)."""
+
+    name = "flow_pnp_visible"
+
+    def read(self, p, flow_inter, head_pose, step, last):
+        if step < FLOW_PNP_FIRST_STEP and not last:
+            return Reading(head_pose.copy())
+        # after the last step the score reuses the confirmed cells, even where the pose is the head's
+        confirmed = confirmed_cells(p.projector, flow_inter, p.render_rgb, p.target_crop)
+        if step < FLOW_PNP_FIRST_STEP:
+            return Reading(head_pose.copy(), confirmed)
+        return Reading(self.fit(p, flow_inter, head_pose, cells_to_fit(confirmed)), confirmed)
+
+
+@register
+class AlignedVisibleFlowPnPReadout(VisibleFlowPnPReadout):
+    """:class:`VisibleFlowPnPReadout`, then aligned photometrically on the same cells (service.alignment)."""
+
+    name = "flow_pnp_visible_aligned"
+
+    def aligns(self, step):
+        return step >= FLOW_PNP_FIRST_STEP
+
+    def align(self, p, pose, confirmed):
+        return align_pose(p.projector, p.mask, p.render_rgb, p.target_crop, p.K_crop, pose, cells_to_fit(confirmed))
+
+
+READOUTS = tuple(_REGISTERED)  # every readout's name, in registration order
+
+
+def check_readout(name: str) -> str:
+    """``name`` if it is one of READOUTS (else ValueError)."""
+    if name not in _REGISTERED:
+        raise ValueError(f"pose readout {name!r}: expected one of {', '.join(_REGISTERED)}")
+    return name
+
+
+def make_readout(name: str) -> Readout:
+    """The readout registered as ``name`` (ValueError for an unknown one)."""
+    return _REGISTERED[check_readout(name)]()

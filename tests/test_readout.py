@@ -15,6 +15,7 @@ from model_export.evaluation.refiners import OnnxGMFlow, make_refiner
 from model_export.evaluation.shards import load_benchmark
 from model_export.synth import synth_v1_config, write_shard
 from service import geometry as geo
+from service import readout as readouts
 from service.errors import ModelError
 from service.model import OnnxRefinerModel
 from service.pipeline import confirmed_score
@@ -238,3 +239,30 @@ def test_the_score_drops_where_the_image_does_not_show_the_object(tmp_path):
     assert max(u.score for u in unseen) < 0.01
     assert all(r.score > u.score for r, u in zip(seen, unseen))
     assert np.mean([r.score for r in seen]) > 0.05
+
+
+def test_a_new_readout_is_one_registered_class(tmp_path, monkeypatch):
+    """The pipeline knows readouts only through their interface: a class registered under a
+    name is accepted as a pose readout and reports what it reads; the loop itself is unchanged
+    (the head's pose still drives it: the scores equal the head readout's where the reported
+    pose is the head's)."""
+    monkeypatch.setattr(readouts, "_REGISTERED", dict(readouts._REGISTERED))  # register for this test only
+
+    @readouts.register
+    class InitialPoseReadout(readouts.Readout):
+        name = "initial_pose"
+
+        def read(self, p, flow_inter, head_pose, step, last):
+            return readouts.Reading(p.target.initial_pose.copy())
+
+    size = json.loads((model_dir() / "manifest.json").read_text())["input_size"]
+    write_shard((replace(synth_v1_config(), num_shapes=2, crop_size=size), 97, 0, 2, str(tmp_path), False))
+    batch = {k: v for k, v in load_benchmark(tmp_path).items() if k != "_shards"}
+    refiner = OnnxGMFlow(str(model_dir()), threads=1, pose_readout="initial_pose")
+    assert refiner.pipeline.pose_readout == "initial_pose"
+    results, _, _ = refiner.pipeline.iterate(refiner.prepared(batch), 2, return_trace=True)
+    for r, pose0 in zip(results, batch["pose_init"]):
+        np.testing.assert_array_equal(r.pose, pose0)
+        assert len(r.trace) == 2 and all(np.array_equal(t, pose0) for t in r.trace)
+    with pytest.raises(ValueError, match="initial_pose"):  # the registry is the test's own
+        readouts.check_readout("no_such_readout")
