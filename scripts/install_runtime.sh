@@ -18,9 +18,10 @@
 set -euo pipefail
 
 # OSMesa is the renderer's default (service/rendering.py).  pyrender imports pyglet, which loads
-# libGL.so.1 (libgl1 -> libglx-mesa0 -> libgl1-mesa-dri), so that chain is needed even headless;
-# libegl1 + libegl-mesa0 add the PYOPENGL_PLATFORM=egl alternative for ~1 MB.
-GL_PACKAGES=(libosmesa6 libgl1 libegl1 libegl-mesa0 libgl1-mesa-dri)
+# libGL.so.1 (libgl1 -> libglx-mesa0 -> libgl1-mesa-dri) and (pyglet 2.1.19 at least) libXrender.so.1
+# (libxrender1; libX11 comes with libgl1), so those are needed even headless; libegl1 +
+# libegl-mesa0 add the PYOPENGL_PLATFORM=egl alternative for ~1 MB.
+GL_PACKAGES=(libosmesa6 libgl1 libegl1 libegl-mesa0 libgl1-mesa-dri libxrender1)
 PROJECT=gmflow-refiner
 PYTHON=${PYTHON:-python3}
 DRY_RUN=0
