@@ -264,11 +264,13 @@ def end_to_end_functions(pipeline, torch_side: TorchRefiner | None, case: Case, 
                          passes: int = 1, polish_iterations: int = 0) -> dict[str, Callable[[], object]]:
     """The service path (decode -> pipeline.refine) and, given ``torch_side``, its eager twin."""
     from service.images import decode_encoded  # noqa: PLC0415
+    from service.pipeline import RefineOptions  # noqa: PLC0415
+
+    options = RefineOptions(iterations, passes=passes, polish_iterations=polish_iterations)
 
     def onnx():
         image = decode_encoded(case.png, MAX_IMAGE_PIXELS)
-        return pipeline.refine(image, case.K, [case.target], iterations, passes=passes,
-                               polish_iterations=polish_iterations)
+        return pipeline.refine(image, case.K, [case.target], options)
 
     fns = {"onnxruntime": onnx}
     if torch_side is not None:

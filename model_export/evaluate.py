@@ -22,7 +22,7 @@ and reports, for the initial poses and for the refined poses at N = 1, 2, 4, 8:
 The refiners:
 
 - ``gmflow`` with ``--backend onnx`` (default): the service's own loop
-  (``service.pipeline.RefinementPipeline.iterate``) on the exported model folder, fed the
+  (``service.pipeline.RefinementLoop.iterate``) on the exported model folder, fed the
   benchmark's crops and renders (the same crop and render the service computes, see
   ``model_export.synth``), in batches;
 - ``gmflow`` with ``--passes P`` (onnx): P render-and-refine passes, each of the default N

@@ -21,7 +21,7 @@ image).  The first sample of each kind in benchmark order is taken (no cherry-pi
    pose (green, thin).
 
 The network runs as the service runs it (``service.model.OnnxRefinerModel``); the loop is
-:class:`service.pipeline.RefinementPipeline`'s, replayed step by step here to keep each step's
+:class:`service.pipeline.RefinementLoop`'s, replayed step by step here to keep each step's
 f_inter (``iterate`` returns only poses) and checked against ``iterate``'s own trace.
 Flows are render-to-target: render pixel u lands at u + f(u) in the target; the
 reconstruction pulls render colours to each target pixel v through the inverse of f, found by
@@ -50,7 +50,7 @@ from service import geometry as geo
 from service import metrics
 from service.model import OnnxRefinerModel
 from service.overlay import draw_outlines
-from service.pipeline import RefinementPipeline, RefineTarget, prepare_rendered
+from service.pipeline import RefinementLoop, RefineTarget, prepare_rendered
 
 KINDS = ("complete", "occluded", "truncated")
 COLUMNS = ("target crop", "render at $P_0$", "intermediate flow $f_{inter}$", "render warped by $f_{inter}$",
@@ -118,7 +118,7 @@ class LoopTrace:
 
 def trace_loop(model, prepared, iterations: int) -> LoopTrace:
     """One object through encoder and ``iterations`` steps exactly as
-    ``RefinementPipeline.iterate`` runs them, keeping every step's intermediate flow."""
+    ``RefinementLoop.iterate`` runs them, keeping every step's intermediate flow."""
     nchw = lambda a: np.ascontiguousarray(a.transpose(2, 0, 1)[None], dtype=np.float32)
     state = model.encode(nchw(prepared.target_crop), nchw(prepared.render_rgb),
                          prepared.render_geometry[None].astype(np.float32))
@@ -225,7 +225,7 @@ def outline_panel(target_crop: np.ndarray, K_crop: np.ndarray, mesh, poses: dict
 def figure_rows(model, data: dict[str, np.ndarray], picks: dict[str, int], iterations: int) -> list[dict]:
     """Every panel of every row, plus the numbers the row's label shows."""
     # the figure shows the network's own loop, so the pose head's readout whatever the manifest names
-    pipeline = RefinementPipeline(model, catalog=None, renderers=None, pose_readout="head")
+    pipeline = RefinementLoop(model, pose_readout="head")
     stride = model.spec.flow_stride
     rows = []
     for kind, i in picks.items():
@@ -237,7 +237,7 @@ def figure_rows(model, data: dict[str, np.ndarray], picks: dict[str, int], itera
         trace = trace_loop(model, prepared, iterations)
         results, _, _ = pipeline.iterate([prepared], iterations, return_trace=True)
         if not np.allclose(np.stack(results[0].trace), np.stack(trace.poses), atol=1e-6):
-            raise RuntimeError("the figure's step-by-step loop disagrees with RefinementPipeline.iterate")
+            raise RuntimeError("the figure's step-by-step loop disagrees with RefinementLoop.iterate")
         refined = trace.poses[-1]
         f_inter = upsample_flow(trace.flows_inter[-1], stride)
         f_pose = geo.pose_to_flow(prepared.points_obj, prepared.mask, K_crop, refined).astype(np.float32)

@@ -43,6 +43,18 @@ class RefineTarget:
     initial_pose: np.ndarray  # 4x4 object-to-camera
 
 
+@dataclass(frozen=True)
+class RefineOptions:
+    """What a request asks of the refinement: ``iterations`` steps per pass, ``passes``
+    render-and-refine passes, then ``polish_iterations`` of the classical polish; with
+    ``return_trace``, the pose after every step (and polish iteration) too."""
+
+    iterations: int
+    passes: int = 1
+    polish_iterations: int = 0
+    return_trace: bool = False
+
+
 @dataclass
 class RefinementResult:
     object_id: str
@@ -102,13 +114,99 @@ def prepare_rendered(target: RefineTarget, K_crop: np.ndarray, target_crop: np.n
     return PreparedObject(target, K_crop, target_crop, render_rgb, geometry, points, mask, projector)
 
 
+class RefinementLoop:
+    """The network's loop on objects already cropped and rendered (:class:`PreparedObject`):
+    the model and the readout, nothing that crops or renders.  :class:`RefinementPipeline`
+    runs it on what it prepares; the evaluation runs it on a benchmark's stored crops and renders."""
+
+    def __init__(self, model: OnnxRefinerModel, pose_readout: str | None = None) -> None:
+        self.model = model
+        # which pose each step reports (service.readout); None = the model manifest's
+        self.readout = make_readout(pose_readout or model.spec.pose_readout)
+        self.size = model.spec.input_size
+
+    @property
+    def pose_readout(self) -> str:
+        """The readout's name (service.readout.READOUTS)."""
+        return self.readout.name
+
+    def iterate(
+        self,
+        prepared: Sequence[PreparedObject],
+        iterations: int,
+        return_trace: bool = False,
+        check: Callable[[], None] = lambda: None,
+        times: StageTimes | None = None,
+    ) -> tuple[list[RefinementResult], StageTimes, int]:
+        """The network loop on already-cropped, already-rendered objects (one batch):
+        encoder, then N x (step, pose update, pose-to-flow, readout)."""
+        times = times or StageTimes()
+        check()
+        with times.stage("encode"):
+            to_nchw = lambda key: np.stack([getattr(p, key) for p in prepared]).transpose(0, 3, 1, 2).astype(np.float32)
+            state = self.model.encode(to_nchw("target_crop"), to_nchw("render_rgb"),
+                                      np.stack([p.render_geometry for p in prepared]).astype(np.float32))
+        b = len(prepared)
+        hc = self.size // self.model.spec.flow_stride
+        flow = np.zeros((b, 2, hc, hc), dtype=np.float32)
+        poses = [p.target.initial_pose.copy() for p in prepared]  # the head's: they drive the loop
+        reported = [pose.copy() for pose in poses]  # the readout's (service.readout)
+        traces: list[list[np.ndarray]] = [[] for _ in prepared]
+        flow_inter = flow
+        pose_flows: list[np.ndarray | None] = [None] * b  # coarse flow induced by the current pose
+        confirmed: list[np.ndarray | None] = [None] * b  # the cells the last reading's image confirms, if it needed them
+        for k in range(iterations):
+            check()
+            with times.stage("step"):
+                out = self.model.run_step(state, flow)
+            state["hidden"] = out["hidden_out"]
+            flow_inter = out["flow_inter"]
+            with times.stage("project"):
+                next_flow = np.empty_like(flow)
+                for i, p in enumerate(prepared):
+                    poses[i] = geo.apply_pose_update(poses[i], out["rot6d"][i], out["trans_update"][i], p.K_crop)
+                    last = k == iterations - 1
+                    if return_trace or last:
+                        # the score reuses the last reading's confirmed cells (where the readout
+                        # did not need them, object_score finds them, in the score stage)
+                        reading = self.readout.read(p, flow_inter[i], poses[i], k + 1, last)
+                        reported[i], confirmed[i] = reading.pose, reading.confirmed
+                    if return_trace:
+                        traces[i].append(reported[i].copy())
+                    if self.model.spec.shape_constraint or last:
+                        # (after the last step this is the score's reference, not a query)
+                        pose_flows[i] = p.projector.coarse_flow(poses[i])
+                    next_flow[i] = pose_flows[i].transpose(2, 0, 1) if self.model.spec.shape_constraint else flow_inter[i]
+                flow = next_flow
+            if self.readout.aligns(k + 1) and (return_trace or k == iterations - 1):
+                with times.stage("align"):
+                    for i, p in enumerate(prepared):
+                        reported[i] = self.readout.align(p, reported[i], confirmed[i])
+                        if return_trace:
+                            traces[i][-1] = reported[i].copy()
+        with times.stage("score"):
+            results = []
+            for i, p in enumerate(prepared):
+                if iterations:
+                    # the head's reported pose has its flow already (the last projection)
+                    pose_flow = pose_flows[i] if self.readout.reports_head_pose else None
+                    score, consistency = object_score(p, reported[i], flow_inter[i], confirmed[i], pose_flow)
+                else:
+                    score, consistency = 0.0, float("nan")
+                results.append(RefinementResult(p.target.object_id, reported[i], traces[i], score, consistency))
+        return results, times, iterations
+
+
+
 class RefinementPipeline:
+    """A request's refinement: crop and render each object from the catalog's meshes, run
+    the :class:`RefinementLoop`, more passes and the classical polish as asked."""
+
     def __init__(self, model: OnnxRefinerModel, catalog: ObjectCatalog, renderers: RendererPool,
                  polish_renderers: RendererPool | None = None, polish: ClassicalConfig | None = None,
                  pose_readout: str | None = None) -> None:
         self.model = model
-        # which pose each step reports (service.readout); None = the model manifest's
-        self.readout = make_readout(pose_readout or model.spec.pose_readout)
+        self.loop = RefinementLoop(model, pose_readout)
         self.catalog = catalog
         self.renderers = renderers
         self.size = model.spec.input_size
@@ -120,8 +218,8 @@ class RefinementPipeline:
 
     @property
     def pose_readout(self) -> str:
-        """The readout's name (service.readout.READOUTS)."""
-        return self.readout.name
+        """The loop's readout's name (service.readout.READOUTS)."""
+        return self.loop.pose_readout
 
     def prepare(self, image: np.ndarray, K: np.ndarray, target: RefineTarget, times: StageTimes,
                 field_prefix: str = "initial_pose") -> PreparedObject:
@@ -149,35 +247,33 @@ class RefinementPipeline:
         image: np.ndarray,
         K: np.ndarray,
         targets: Sequence[RefineTarget],
-        iterations: int,
-        return_trace: bool = False,
+        options: RefineOptions,
         check: Callable[[], None] = lambda: None,
         times: StageTimes | None = None,
         field_prefixes: Sequence[str] | None = None,
-        passes: int = 1,
-        polish_iterations: int = 0,
     ) -> tuple[list[RefinementResult], StageTimes, int]:
-        """Refine every target in ``image`` (H, W, 3 uint8) with intrinsics ``K``.
+        """Refine every target in ``image`` (H, W, 3 uint8) with intrinsics ``K`` as ``options`` ask.
 
         ``check`` is called between stages and steps and raises (deadline passed, client
-        gone) to stop the work.  ``passes`` > 1 renders again at each pass's refined pose and
-        refines from there (``iterations`` steps per pass; the trace runs on across passes).
-        Why it helps: a single render can only be compared at the initial pose's scale, and
-        depth (the object's scale in the crop) is where single-pass refinements fail.
-        ``polish_iterations`` > 0 runs :meth:`polish` after the last pass.
-        Returns results in the order of ``targets``, the stage times and the number of
-        iterations run per pass.
+        gone) to stop the work.  More than one pass renders again at each pass's refined pose
+        and refines from there (the trace runs on across passes).  Why it helps: a single
+        render can only be compared at the initial pose's scale, and depth (the object's scale
+        in the crop) is where single-pass refinements fail.  Polish iterations run
+        :meth:`polish` after the last pass.  ``field_prefixes`` name each target's request
+        field in errors.  Returns results in the order of ``targets``, the stage times and the
+        number of iterations run per pass.
         """
         times = times or StageTimes()
         prefixes = field_prefixes or ["initial_pose"] * len(targets)
+        trace = options.return_trace
         prepared = [self.prepare(image, K, t, times, p) for t, p in zip(targets, prefixes)]
-        results, times, n = self.iterate(prepared, iterations, return_trace, check, times)
-        for _ in range(1, passes):
-            results, more = self.another_pass(image, K, results, iterations, return_trace, check, times)
+        results, times, n = self.iterate(prepared, options.iterations, trace, check, times)
+        for _ in range(1, options.passes):
+            results, more = self.another_pass(image, K, results, options.iterations, trace, check, times)
             if not more:
                 break
-        if polish_iterations:
-            results = self.polish(image, K, results, polish_iterations, return_trace, check, times)
+        if options.polish_iterations:
+            results = self.polish(image, K, results, options.polish_iterations, trace, check, times)
         return results, times, n
 
     def polish(
@@ -251,63 +347,8 @@ class RefinementPipeline:
         check: Callable[[], None] = lambda: None,
         times: StageTimes | None = None,
     ) -> tuple[list[RefinementResult], StageTimes, int]:
-        """The network loop on already-cropped, already-rendered objects (one batch):
-        encoder, then N x (step, pose update, pose-to-flow).  The evaluation runs this too."""
-        times = times or StageTimes()
-        check()
-        with times.stage("encode"):
-            to_nchw = lambda key: np.stack([getattr(p, key) for p in prepared]).transpose(0, 3, 1, 2).astype(np.float32)
-            state = self.model.encode(to_nchw("target_crop"), to_nchw("render_rgb"),
-                                      np.stack([p.render_geometry for p in prepared]).astype(np.float32))
-        b = len(prepared)
-        hc = self.size // self.model.spec.flow_stride
-        flow = np.zeros((b, 2, hc, hc), dtype=np.float32)
-        poses = [p.target.initial_pose.copy() for p in prepared]  # the head's: they drive the loop
-        reported = [pose.copy() for pose in poses]  # the readout's (service.readout)
-        traces: list[list[np.ndarray]] = [[] for _ in prepared]
-        flow_inter = flow
-        pose_flows: list[np.ndarray | None] = [None] * b  # coarse flow induced by the current pose
-        confirmed: list[np.ndarray | None] = [None] * b  # the cells the last reading's image confirms, if it needed them
-        for k in range(iterations):
-            check()
-            with times.stage("step"):
-                out = self.model.run_step(state, flow)
-            state["hidden"] = out["hidden_out"]
-            flow_inter = out["flow_inter"]
-            with times.stage("project"):
-                next_flow = np.empty_like(flow)
-                for i, p in enumerate(prepared):
-                    poses[i] = geo.apply_pose_update(poses[i], out["rot6d"][i], out["trans_update"][i], p.K_crop)
-                    last = k == iterations - 1
-                    if return_trace or last:
-                        # the score reuses the last reading's confirmed cells (where the readout
-                        # did not need them, object_score finds them, in the score stage)
-                        reading = self.readout.read(p, flow_inter[i], poses[i], k + 1, last)
-                        reported[i], confirmed[i] = reading.pose, reading.confirmed
-                    if return_trace:
-                        traces[i].append(reported[i].copy())
-                    if self.model.spec.shape_constraint or last:
-                        # (after the last step this is the score's reference, not a query)
-                        pose_flows[i] = p.projector.coarse_flow(poses[i])
-                    next_flow[i] = pose_flows[i].transpose(2, 0, 1) if self.model.spec.shape_constraint else flow_inter[i]
-                flow = next_flow
-            if self.readout.aligns(k + 1) and (return_trace or k == iterations - 1):
-                with times.stage("align"):
-                    for i, p in enumerate(prepared):
-                        reported[i] = self.readout.align(p, reported[i], confirmed[i])
-                        if return_trace:
-                            traces[i][-1] = reported[i].copy()
-        with times.stage("score"):
-            results = []
-            for i, p in enumerate(prepared):
-                if iterations:
-                    # the head's reported pose has its flow already (the last projection)
-                    pose_flow = pose_flows[i] if self.readout.reports_head_pose else None
-                    score, consistency = object_score(p, reported[i], flow_inter[i], confirmed[i], pose_flow)
-                else:
-                    score, consistency = 0.0, float("nan")
-                results.append(RefinementResult(p.target.object_id, reported[i], traces[i], score, consistency))
-        return results, times, iterations
+        """:meth:`RefinementLoop.iterate`: the network loop on objects already cropped and rendered."""
+        return self.loop.iterate(prepared, iterations, return_trace, check, times)
 
 
 def object_score(p: PreparedObject, pose: np.ndarray, flow_inter: np.ndarray, confirmed: np.ndarray | None = None,

@@ -20,7 +20,7 @@ from service.admission import AdmissionController, StreamSlots
 from service.catalog import ObjectCatalog
 from service.errors import Cancelled, DeadlineExceeded, InvalidArgument, ShuttingDown
 from service.logs import request_id
-from service.pipeline import RefinementPipeline, RefineTarget, StageTimes
+from service.pipeline import RefinementPipeline, RefineOptions, RefineTarget, StageTimes
 from service.telemetry import Telemetry
 
 
@@ -98,8 +98,13 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
         catalog.info(object_id)  # NotFound early, before taking a worker
         return object_id
 
+    def _options(self, request: pb.RefinePoseRequest | pb.RefinePosesRequest) -> RefineOptions:
+        """The request's iterations, passes and polish (validated, defaults filled in) and whether it wants the trace."""
+        return RefineOptions(iterations=self._iterations(request.iterations), passes=self._passes(request.passes),
+                             polish_iterations=self._polish_iterations(request), return_trace=request.return_trace)
+
     def _run(self, context, decode: Callable[[], tuple[np.ndarray, np.ndarray]], targets: list[RefineTarget],
-             iterations: int, return_trace: bool, prefixes: list[str], passes: int = 1, polish_iterations: int = 0):
+             options: RefineOptions, prefixes: list[str]):
         pipeline, _ = self._ready()
         t0 = time.perf_counter()
         check = self._checker(context)
@@ -109,8 +114,7 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
             check()
             with times.stage("decode"):
                 image, K = decode()
-            results, times, n = pipeline.refine(image, K, targets, iterations, return_trace, check, times, prefixes,
-                                                passes, polish_iterations)
+            results, times, n = pipeline.refine(image, K, targets, options, check, times, prefixes)
         self.telemetry.observe_stages(times)
         self.telemetry.refined.inc(len(results))
         self.telemetry.iterations.inc(n * sum(r.passes for r in results))
@@ -132,11 +136,9 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
         if not request.HasField("initial_pose"):
             raise InvalidArgument("initial_pose", "is required")
         target = convert.target_from(request.object_id, request.initial_pose, "object_id", "initial_pose")
-        iterations = self._iterations(request.iterations)
-        passes = self._passes(request.passes)
-        polish = self._polish_iterations(request)
-        results, timings, n = self._run(context, self._decoder(request.image, request.camera), [target], iterations,
-                                        request.return_trace, ["initial_pose"], passes, polish)
+        options = self._options(request)
+        results, timings, n = self._run(context, self._decoder(request.image, request.camera), [target], options,
+                                        ["initial_pose"])
         r = results[0]
         return pb.RefinePoseResponse(pose=convert.pose_to_proto(r.pose), trace=[convert.pose_to_proto(p) for p in r.trace],
                                      timings=timings, score=r.score, iterations_run=n, request_id=request_id.get(),
@@ -157,11 +159,9 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
             targets.append(convert.target_from(obj.object_id, obj.initial_pose, f"objects[{i}].object_id",
                                                f"objects[{i}].initial_pose"))
             prefixes.append(f"objects[{i}].initial_pose")
-        iterations = self._iterations(request.iterations)
-        passes = self._passes(request.passes)
-        polish = self._polish_iterations(request)
-        results, timings, n = self._run(context, self._decoder(request.image, request.camera), targets, iterations,
-                                        request.return_trace, prefixes, passes, polish)
+        options = self._options(request)
+        results, timings, n = self._run(context, self._decoder(request.image, request.camera), targets, options,
+                                        prefixes)
 
         return pb.RefinePosesResponse(results=[convert.result_to_object(r) for r in results], timings=timings,
                                       iterations_run=n, request_id=request_id.get(), model=self.model_name)
@@ -191,7 +191,7 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
                              max_streams=self.streams.limit, pose_readout=self.pose_readout)
 
     def TrackPose(self, request_iterator: Iterator[pb.TrackPoseRequest], context) -> Iterator[pb.TrackPoseResponse]:
-        """State per stream: object, camera message, iterations, polish iterations and the last pose."""
+        """State per stream: object, camera message, refinement options and the last pose."""
         _, catalog = self._ready()
         release = self.streams.acquire()
         # Released when the generator ends or is closed, and by gRPC's callback when the call
@@ -214,8 +214,9 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
                     raise InvalidArgument("start.initial_pose", "is required")
                 state = {"object_id": start.object_id, "camera": start.camera,
                          "pose": convert.pose_from_proto(start.initial_pose, "start.initial_pose"),
-                         "iterations": self._iterations(start.iterations, self.limits.track_iterations),
-                         "polish": self._polish_iterations(start, "start.polish_iterations")}
+                         "options": RefineOptions(
+                             iterations=self._iterations(start.iterations, self.limits.track_iterations),
+                             polish_iterations=self._polish_iterations(start, "start.polish_iterations"))}
                 continue
             if kind != "frame":
                 raise InvalidArgument(f"message[{index}]", "is empty: send a start or a frame")
@@ -227,9 +228,8 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
             else:
                 pose0 = state["pose"]
             results, timings, n = self._run(context, self._decoder(frame.image, state["camera"]),
-                                            [RefineTarget(state["object_id"], pose0)], state["iterations"], False,
-                                            ["frame.reset_pose" if frame.HasField("reset_pose") else "tracked pose"],
-                                            polish_iterations=state["polish"])
+                                            [RefineTarget(state["object_id"], pose0)], state["options"],
+                                            ["frame.reset_pose" if frame.HasField("reset_pose") else "tracked pose"])
             state["pose"] = results[0].pose
             yield pb.TrackPoseResponse(frame_id=frame.frame_id, pose=convert.pose_to_proto(results[0].pose),
                                        score=results[0].score, timings=timings, iterations_run=n,

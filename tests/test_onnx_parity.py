@@ -32,7 +32,7 @@ from model_export.train import model_from_checkpoint, save_untrained_checkpoint
 from service import geometry as geo
 from service.catalog import ObjectCatalog
 from service.model import OnnxRefinerModel
-from service.pipeline import RefinementPipeline, RefinementResult, RefineTarget
+from service.pipeline import RefinementPipeline, RefinementResult, RefineOptions, RefineTarget
 from service.rendering import Renderer, RenderResult
 from service.scenes import Scene, make_scene
 from tests.support import model_dir
@@ -164,7 +164,7 @@ def run_pipeline(pair: ModelPair, catalog: ObjectCatalog, scene: Scene,
     # the network loop's parity: the pose head's readout (the other readouts post-process it; test_readout)
     pipeline = RefinementPipeline(model, catalog, renderers, pose_readout="head")
     targets = [RefineTarget(oid, pose) for oid, pose in zip(scene.object_ids, scene.poses_init)]
-    results, _, ran = pipeline.refine(scene.image, scene.K, targets, iterations, return_trace=True)
+    results, _, ran = pipeline.refine(scene.image, scene.K, targets, RefineOptions(iterations, return_trace=True))
     assert ran == iterations and len(model.steps) == iterations and len(renderers.renders) == len(targets)
     return results, model, renderers
 

@@ -11,7 +11,7 @@ import pytest
 
 from service import geometry as geo
 from service.model import OnnxRefinerModel
-from service.pipeline import RefinementPipeline, RefineTarget
+from service.pipeline import RefinementPipeline, RefineOptions, RefineTarget
 from service.rendering import RendererPool
 from tests.support import make_scenes
 
@@ -48,9 +48,10 @@ def _targets(scene) -> list[RefineTarget]:
 
 
 def test_the_first_pass_is_the_single_render_refinement(pipeline, scene):
-    single, _, _ = pipeline.refine(scene.image, scene.K, _targets(scene), ITERATIONS, return_trace=True)
+    single, _, _ = pipeline.refine(scene.image, scene.K, _targets(scene), RefineOptions(ITERATIONS, return_trace=True))
     before = pipeline.renderers.calls
-    multi, _, ran = pipeline.refine(scene.image, scene.K, _targets(scene), ITERATIONS, return_trace=True, passes=3)
+    multi, _, ran = pipeline.refine(scene.image, scene.K, _targets(scene),
+                                      RefineOptions(ITERATIONS, passes=3, return_trace=True))
     assert ran == ITERATIONS
     assert pipeline.renderers.calls - before == 3 * len(scene.object_ids)  # one render per object and pass
     for one, three in zip(single, multi):
@@ -62,7 +63,7 @@ def test_the_first_pass_is_the_single_render_refinement(pipeline, scene):
 
 
 def test_an_object_whose_refined_pose_left_the_image_keeps_its_result(pipeline, scene):
-    results, _, _ = pipeline.refine(scene.image, scene.K, _targets(scene), ITERATIONS)
+    results, _, _ = pipeline.refine(scene.image, scene.K, _targets(scene), RefineOptions(ITERATIONS))
     lost = replace(results[0], pose=geo.make_pose(results[0].pose[:3, :3], [5.0, 0.0, 0.5]))  # far left of the camera
     out, took = pipeline.another_pass(scene.image, scene.K, [lost, results[1]], ITERATIONS)
     assert took == 1

@@ -10,7 +10,7 @@ import pytest
 from service import geometry as geo
 from service.errors import DeadlineExceeded
 from service.model import OnnxRefinerModel
-from service.pipeline import RefinementPipeline, RefinementResult, RefineTarget, StageTimes
+from service.pipeline import RefinementPipeline, RefinementResult, RefineOptions, RefineTarget, StageTimes
 from service.rendering import RendererPool
 from tests.support import make_scenes, pose_error
 
@@ -82,9 +82,9 @@ def test_the_polish_stops_when_the_check_raises(pipeline, scenes):
 def test_refine_runs_the_polish_after_the_passes(pipeline, scenes):
     scene = scenes[1]
     target = [RefineTarget(scene.object_ids[0], scene.poses_init[0])]
-    plain, _, _ = pipeline.refine(scene.image, scene.K, target, 2, return_trace=True, passes=2)
-    polished, times, _ = pipeline.refine(scene.image, scene.K, target, 2, return_trace=True, passes=2,
-                                         polish_iterations=1)
+    plain, _, _ = pipeline.refine(scene.image, scene.K, target, RefineOptions(2, passes=2, return_trace=True))
+    polished, times, _ = pipeline.refine(scene.image, scene.K, target,
+                                         RefineOptions(2, passes=2, polish_iterations=1, return_trace=True))
     assert len(polished[0].trace) == len(plain[0].trace) + 1
     np.testing.assert_allclose(polished[0].trace[3], plain[0].pose, atol=1e-9)
     assert polished[0].passes == 2 and times.ms["polish"] > 0

@@ -50,7 +50,7 @@ for name in modules:
 
 from service.catalog import ObjectCatalog
 from service.model import OnnxRefinerModel
-from service.pipeline import RefinementPipeline, RefineTarget
+from service.pipeline import RefinementPipeline, RefineOptions, RefineTarget
 from service.rendering import Renderer, RendererPool
 from service.scenes import make_scene
 
@@ -63,7 +63,7 @@ with Renderer(640, 480) as renderer:
     scene = make_scene(catalog, renderer, np.random.default_rng(0), object_ids=["1", "2"])
 pipeline = RefinementPipeline(model, catalog, renderers)
 targets = [RefineTarget(oid, pose) for oid, pose in zip(scene.object_ids, scene.poses_init)]
-results, times, ran = pipeline.refine(scene.image, scene.K, targets, 4, return_trace=True)
+results, times, ran = pipeline.refine(scene.image, scene.K, targets, RefineOptions(4, return_trace=True))
 renderers.close()
 print(json.dumps({
     "blocked": blocked,

@@ -14,7 +14,7 @@ from model_export.evaluation.config import EvalConfig
 from model_export.evaluation.objects import BenchmarkObjects, CatalogObjects, GeneratedObjects, ProceduralObjects
 from model_export.evaluation.shards import ShardArrays
 from service.model import OnnxRefinerModel
-from service.pipeline import RefinementPipeline, RefineTarget, object_score, prepare_rendered
+from service.pipeline import RefinementLoop, RefinementPipeline, RefineTarget, object_score, prepare_rendered
 from service.rendering import RendererPool
 
 
@@ -28,8 +28,8 @@ class OnnxGMFlow:
 
     def __init__(self, model_dir: str, threads: int, pose_readout: str = "") -> None:
         self.model = OnnxRefinerModel(model_dir, intra_op_threads=threads)
-        # Crops and renders come with the benchmark: no catalog or renderer needed.
-        self.pipeline = RefinementPipeline(self.model, catalog=None, renderers=None, pose_readout=pose_readout or None)
+        # Crops and renders come with the benchmark: the network's loop is all that runs on them.
+        self.pipeline: RefinementLoop | RefinementPipeline = RefinementLoop(self.model, pose_readout or None)
 
     def object_id(self, batch: dict[str, np.ndarray], i: int) -> str:
         return str(int(batch["shape_seed"][i]))
@@ -59,8 +59,11 @@ class OnnxGMFlowPasses(OnnxGMFlow):
         super().__init__(model_dir, threads, pose_readout)
         self.steps = steps
         self.polish_iterations = polish
-        self.pipeline.catalog = self.catalog = BenchmarkObjects(objects)
-        self.pipeline.renderers = RendererPool(self.model.spec.input_size, self.model.spec.input_size)
+        # passes after the first crop and render from the full image, as the service does
+        self.catalog = BenchmarkObjects(objects)
+        size = self.model.spec.input_size
+        self.pipeline = RefinementPipeline(self.model, self.catalog, RendererPool(size, size),
+                                           pose_readout=pose_readout or None)
         self.images = ShardArrays("--passes")
 
     def attach(self, data: dict[str, np.ndarray]) -> None:

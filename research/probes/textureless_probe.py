@@ -55,7 +55,7 @@ def main() -> None:
     from service.catalog import ObjectCatalog  # noqa: PLC0415
     from service.metrics import add  # noqa: PLC0415
     from service.model import OnnxRefinerModel  # noqa: PLC0415
-    from service.pipeline import RefinementPipeline, RefineTarget  # noqa: PLC0415
+    from service.pipeline import RefinementPipeline, RefineOptions, RefineTarget  # noqa: PLC0415
     from service.rendering import Renderer, RendererPool  # noqa: PLC0415
     from service.scenes import HEIGHT, WIDTH, make_scene  # noqa: PLC0415
 
@@ -78,7 +78,7 @@ def main() -> None:
                 for scene in scenes:
                     results, _, _ = pipeline.refine(scene.image, scene.K, [RefineTarget(scene.object_ids[0],
                                                                                          scene.poses_init[0])],
-                                                    args.iterations)
+                                                    RefineOptions(args.iterations))
                     errors.append(add_d(results[0].pose, scene))
                     scores.append(results[0].score)
                 errors = np.array(errors)
