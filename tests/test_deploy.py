@@ -191,7 +191,10 @@ def test_dockerignore_sends_what_the_dockerfile_copies_and_nothing_heavy(dockerf
     for src in sources:
         probe = src if src.endswith((".toml", ".md", ".sh")) else f"{src}/some_file"
         assert not dockerignore_excludes(probe, patterns), f"{src} is copied but .dockerignore drops it"
+    for served in ("manifest.json", "encoder.onnx", "step.onnx"):  # what service/model.py reads
+        assert not dockerignore_excludes(f"models/gmflow-small/{served}", patterns), served
     for heavy in (".venv/bin/python", "data/shard_0.npz", "runs/x/ckpt.pt", "models/gmflow-small/checkpoint.pt",
+                  "models/gmflow-small/eval-synth-v1/errors.npz", "models/gmflow-small/training_metrics.csv",
                   "service/__pycache__/server.cpython-311.pyc", "tests/test_deploy.py", ".git/HEAD"):
         assert dockerignore_excludes(heavy, patterns), f"{heavy} would be sent to the Docker daemon"
 
@@ -237,7 +240,7 @@ def test_install_script_steps_are_offline_torch_free_and_install_the_gl_libs():
     wheels = _script("--dry-run", "wheels", "/src", "/wheels").stdout
     assert "pip wheel" in wheels and "/src" in wheels and "[" not in wheels  # no extras
     libs = _script("--dry-run", "--clean-apt", "system-libs").stdout
-    for package in ("libosmesa6", "libgl1", "libegl1", "libegl-mesa0", "libgl1-mesa-dri"):
+    for package in ("libosmesa6", "libgl1", "libegl1", "libegl-mesa0", "libgl1-mesa-dri", "libxrender1"):
         assert package in libs
     assert "--no-install-recommends" in libs and "rm -rf /var/lib/apt/lists" in libs
     assert "rm -rf" not in _script("--dry-run", "system-libs").stdout  # a developer machine keeps its lists
