@@ -33,11 +33,22 @@ CONCURRENCY = 4  # client threads; below one replica's workers + queue, so nothi
 CALL_TIMEOUT_S = 60.0
 HANG_GUARD_S = 120  # subprocess timeouts: only against hangs, generous for a busy machine
 METHOD = "RefinePose"
+REPLICAS = 2  # docker-compose.yml runs 3 of the same: only the count differs (tests/test_compose.py)
+# Fast health checks for a short test; a long per-try timeout, so that only the kill (not a
+# slow, busy machine) makes Envoy retry.
+TEST_TIMINGS = ("--health-check-interval=0.5s", "--per-try-timeout=20s", "--route-timeout=60s")
 
 
 def render_envoy(*args: str, output: Path) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, str(RENDER), *args, "--output", str(output)], capture_output=True,
                           text=True, timeout=HANG_GUARD_S)
+
+
+def static_fleet_args(targets: list[str], health_ports: list[int]) -> list[str]:
+    """render_envoy.py's arguments for fixed loopback replicas: one endpoint and one health port
+    per replica, every Envoy port picked by the kernel."""
+    return ["--discovery=STATIC", *[f"--upstream={t}" for t in targets], *[f"--health-port={p}" for p in health_ports],
+            "--listen=127.0.0.1:0", "--admin=127.0.0.1:0", *TEST_TIMINGS]
 
 
 def _get(url: str) -> str:
@@ -117,7 +128,7 @@ class Fleet:
 def fleet(shipped_model_dir):
     """Two single-worker replicas behind Envoy, all on loopback, every port picked by the kernel."""
     with tempfile.TemporaryDirectory(prefix="gmflow-envoy-") as tmp:
-        replicas = [ServerProcess(model=shipped_model_dir, workers=1, ort_threads=1) for _ in range(2)]
+        replicas = [ServerProcess(model=shipped_model_dir, workers=1, ort_threads=1) for _ in range(REPLICAS)]
         envoy = None
         try:
             for replica in replicas:  # load both models at once
@@ -125,12 +136,7 @@ def fleet(shipped_model_dir):
             for replica in replicas:
                 replica.wait_health(health_pb2.HealthCheckResponse.SERVING)
             config = Path(tmp) / "envoy.yaml"
-            upstreams = [f"--upstream={r.target}" for r in replicas] + [f"--health-port={r.health_port}"
-                                                                       for r in replicas]
-            # Fast health checks for a short test; a long per-try timeout, so that only the kill
-            # (not a slow, busy machine) makes Envoy retry.
-            rendered = render_envoy("--discovery=STATIC", *upstreams, "--listen=127.0.0.1:0", "--admin=127.0.0.1:0",
-                                    "--health-check-interval=0.5s", "--per-try-timeout=20s", "--route-timeout=60s",
+            rendered = render_envoy(*static_fleet_args([r.target for r in replicas], [r.health_port for r in replicas]),
                                     output=config)
             assert rendered.returncode == 0, rendered.stderr
             envoy = EnvoyProcess(config, Path(tmp)).start()
