@@ -7,7 +7,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 PIP := $(PY) -m pip --disable-pip-version-check -q
 
-.PHONY: run test test-fast lint venv venv-dev proto clean-venv
+.PHONY: run test test-fast lint venv venv-dev proto clean-venv image image-test
 
 # Runtime only (what the Docker image carries): no torch.
 $(VENV)/.runtime: pyproject.toml
@@ -36,6 +36,14 @@ test: lint
 
 test-fast: $(VENV)/.dev
 	$(PY) -m pytest -q -m "not slow" $(ARGS)
+
+# The container image built from the Dockerfile with buildah, and run and checked for real
+# (root, buildah and debootstrap; docs/deployment.md). Not part of `make test`.
+image:
+	scripts/image.sh build
+
+image-test: $(VENV)/.dev
+	PYTHON=$(PY) scripts/image.sh build test
 
 proto: $(VENV)/.dev
 	PYTHON=$(PY) scripts/gen_proto.sh
