@@ -150,7 +150,7 @@ def symmetry_transforms(shape: FamilyShape) -> list[np.ndarray]:
     discrete = [np.eye(4)] + list(shape.discrete_symmetries)
     if shape.symmetric_axis is None:
         return discrete
-    turns = [make_pose(_axis_angle(shape.symmetric_axis, 2 * np.pi * k / CONTINUOUS_SYMMETRY_STEPS), np.zeros(3))
+    turns = [make_pose(axis_angle_rotation(shape.symmetric_axis, 2 * np.pi * k / CONTINUOUS_SYMMETRY_STEPS), np.zeros(3))
              for k in range(CONTINUOUS_SYMMETRY_STEPS)]
     return [d @ t for d in discrete for t in turns]
 
@@ -166,7 +166,7 @@ def padded_symmetries(transforms: Sequence[np.ndarray]) -> np.ndarray:
     return out
 
 
-def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
+def axis_angle_rotation(axis: np.ndarray, angle: float) -> np.ndarray:
     return cv2.Rodrigues((np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis) * angle).reshape(3, 1))[0]
 
 
@@ -178,8 +178,8 @@ def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         if c > 0:
             return np.eye(3)
         perpendicular = np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0])
-        return _axis_angle(perpendicular, np.pi)
-    return _axis_angle(axis, float(np.arctan2(s, c)))
+        return axis_angle_rotation(perpendicular, np.pi)
+    return axis_angle_rotation(axis, float(np.arctan2(s, c)))
 
 
 @lru_cache(maxsize=1)
@@ -463,7 +463,7 @@ class V2SampleGenerator:
 
     # -- pools (deterministic per index) --
 
-    def _pool_object(self, index: int) -> GeneratedObject:
+    def pool_object(self, index: int) -> GeneratedObject:
         if index not in self._pool_objects:
             rng = np.random.default_rng([*self.pool_seed, 1, index])
             offset = BENCHMARK_OBJECT_SEED_OFFSET if self.cfg.held_out else 0
@@ -483,11 +483,11 @@ class V2SampleGenerator:
         offset = BENCHMARK_OBJECT_SEED_OFFSET if cfg.held_out else 0
         obj = make_generated_object(offset + int(rng.integers(0, 2**40)))
         width, height = self.image_size or IMAGE_SIZES[int(rng.random() < cfg.large_image_share)]
-        K = self._camera(rng, width, height)
-        up = self._up_direction(rng)
+        K = self.camera(rng, width, height)
+        up = self.up_direction(rng)
         key = f"v2-{obj.seed}"
         for _attempt in range(MAX_PLACEMENT_ATTEMPTS):
-            placement = self._place(rng, obj, K, width, height, up)
+            placement = self.place(rng, obj, K, width, height, up)
             if placement is None:
                 continue
             pose_gt, items, lights, ambient = placement
@@ -544,7 +544,7 @@ class V2SampleGenerator:
             sample["scene_depth"] = encode_scene_depth(depth)
         return sample
 
-    def _camera(self, rng: np.random.Generator, width: int, height: int) -> np.ndarray:
+    def camera(self, rng: np.random.Generator, width: int, height: int) -> np.ndarray:
         cfg = self.cfg
         fx = rng.uniform(*cfg.focal_px)
         fy = fx * rng.uniform(0.97, 1.03)
@@ -552,15 +552,15 @@ class V2SampleGenerator:
         cy = height / 2 + rng.uniform(-cfg.principal_offset_px, cfg.principal_offset_px)
         return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
 
-    def _up_direction(self, rng: np.random.Generator) -> np.ndarray:
+    def up_direction(self, rng: np.random.Generator) -> np.ndarray:
         """The world's up in the camera frame (OpenCV: y down): a camera pitched down by
         ``pitch`` sees up as (0, -cos, -sin), then rolled a little about its optical axis."""
         pitch = np.radians(rng.uniform(*self.cfg.pitch_deg))
         roll = np.radians(rng.uniform(-10, 10))
         up = np.array([0.0, -np.cos(pitch), -np.sin(pitch)])
-        return _axis_angle(np.array([0.0, 0, 1]), roll) @ up
+        return axis_angle_rotation(np.array([0.0, 0, 1]), roll) @ up
 
-    def _place(self, rng, obj: GeneratedObject, K, width, height, up):
+    def place(self, rng, obj: GeneratedObject, K, width, height, up):
         """One random arrangement: (object pose, target-image items, lights, ambient) or None."""
         cfg = self.cfg
         d = obj.diameter
@@ -574,7 +574,7 @@ class V2SampleGenerator:
         has_plane = rng.random() < cfg.support_plane_prob
         standing = has_plane and rng.random() < cfg.standing_prob
         if standing:  # the shape's up axis along the world's up, a random turn about it
-            rotation = _axis_angle(up, rng.uniform(0, 2 * np.pi)) @ _rotation_between(obj.shape.up_axis, up)
+            rotation = axis_angle_rotation(up, rng.uniform(0, 2 * np.pi)) @ _rotation_between(obj.shape.up_axis, up)
         else:
             rotation = random_rotation(rng)
         pose_gt = make_pose(rotation, centre)
@@ -593,7 +593,7 @@ class V2SampleGenerator:
         if rng.random() < cfg.occluder_prob:  # between the camera and the object
             for _ in range(int(rng.integers(*cfg.occluder_count))):
                 occ_index = int(rng.integers(0, POOL_SIZE))
-                occ = self._pool_object(occ_index)
+                occ = self.pool_object(occ_index)
                 lateral = rng.normal(scale=d * cfg.occluder_spread, size=3)
                 lateral -= centre * np.dot(lateral, centre) / np.dot(centre, centre)
                 position = centre * rng.uniform(0.55, 0.9) + lateral
@@ -605,8 +605,8 @@ class V2SampleGenerator:
             depthwise = np.cross(side, up)
             for _ in range(int(rng.integers(*cfg.distractor_count))):
                 other_index = int(rng.integers(0, POOL_SIZE))
-                other = self._pool_object(other_index)
-                turn = _axis_angle(up, rng.uniform(0, 2 * np.pi)) @ _rotation_between(other.shape.up_axis, up)
+                other = self.pool_object(other_index)
+                turn = axis_angle_rotation(up, rng.uniform(0, 2 * np.pi)) @ _rotation_between(other.shape.up_axis, up)
                 offset = (side * rng.choice([-1, 1]) * rng.uniform(0.6, 2.5) + depthwise * rng.uniform(-1.5, 2.5))
                 base = plane_point + offset * (d + other.diameter) / 2
                 lift = -float((other.shape.vertices @ turn.T @ up).min())

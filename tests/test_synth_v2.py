@@ -58,13 +58,13 @@ def test_a_sample_has_every_key_and_sane_values(generator):
 
 def test_the_camera_reaches_its_ranges(generator):
     rng = np.random.default_rng(3)
-    Ks = np.array([generator._camera(rng, 640, 480) for _ in range(400)])
+    Ks = np.array([generator.camera(rng, 640, 480) for _ in range(400)])
     fx, fy, cx, cy = Ks[:, 0, 0], Ks[:, 1, 1], Ks[:, 0, 2], Ks[:, 1, 2]
     assert fx.min() < 470 and fx.max() > 730 and fx.min() >= 450 and fx.max() <= 750
     assert np.all(np.abs(fy / fx - 1) <= 0.03 + 1e-9)
     assert np.abs(cx - 320).max() > 25 and np.abs(cx - 320).max() <= 30
     assert np.abs(cy - 240).max() > 25 and np.abs(cy - 240).max() <= 30
-    ups = np.array([generator._up_direction(rng) for _ in range(400)])
+    ups = np.array([generator.up_direction(rng) for _ in range(400)])
     pitch = np.degrees(np.arcsin(-ups[:, 2]))
     assert pitch.min() < 15 and pitch.max() > 65
 
@@ -161,3 +161,22 @@ def test_no_module_of_the_project_imports_a_reserved_asset_package():
     assert not {k: v for k, v in offenders.items() if v}
     dependencies = (ROOT / "pyproject.toml").read_text().lower()
     assert not any(name in dependencies for name in ("pybullet", "robosuite"))
+
+
+def test_tracking_sequences_are_deterministic_and_their_objects_load_as_a_bop_folder(tmp_path):
+    from model_export.track_v2 import export_objects, make_sequence, perturbed_start
+    from service.catalog import ObjectCatalog
+
+    a, b = make_sequence(0, 5, frames=4), make_sequence(0, 5, frames=4)
+    for x, y in zip(a.images, b.images):
+        np.testing.assert_array_equal(x, y)
+    assert a.occluder_from == 2 and not np.array_equal(a.images[1], a.images[2])
+    steps = [np.degrees(np.arccos(np.clip((np.trace(p[:3, :3].T @ q[:3, :3]) - 1) / 2, -1, 1)))
+             for p, q in zip(a.poses_gt, a.poses_gt[1:])]
+    np.testing.assert_allclose(steps, 1.0, atol=1e-6)
+    start = perturbed_start(a.poses_gt[0], np.random.default_rng(0))
+    assert abs(np.linalg.norm(start[:3, 3] - a.poses_gt[0][:3, 3]) - 0.005) < 1e-9
+    export_objects([a], tmp_path)
+    model = ObjectCatalog(tmp_path).get(a.object_id)
+    assert abs(model.info.diameter - a.obj.diameter) < 1e-6
+    assert abs(float(np.ptp(model.mesh.vertices, axis=0).max()) - float(np.ptp(a.obj.mesh.vertices, axis=0).max())) < 1e-4
