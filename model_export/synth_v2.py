@@ -35,7 +35,6 @@ Everything is a function of ``(split seed, shard index, sample index)``.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from functools import lru_cache
 from typing import Hashable, Sequence
 
 import cv2
@@ -68,6 +67,8 @@ _CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
 
 @dataclass(frozen=True)
 class V2Config:
+    """What generator v2 draws from (the ranges of the module docstring)."""
+
     crop_size: int = 128
     crop_scale: tuple[float, float] = (1.1, 1.4)  # random in training; the benchmark fixes 1.2
     held_out: bool = False  # benchmark objects, textures and photos
@@ -182,11 +183,6 @@ def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return axis_angle_rotation(axis, float(np.arctan2(s, c)))
 
 
-@lru_cache(maxsize=1)
-def _lazy_pyrender():
-    return import_pyrender()
-
-
 # ----------------------------------------------------------------------------- scenes
 
 
@@ -224,7 +220,7 @@ class SceneRenderer:
     """
 
     def __init__(self, width: int, height: int) -> None:
-        pr = _lazy_pyrender()
+        pr = import_pyrender()
         self._pr = pr
         self._renderer = pr.OffscreenRenderer(width, height)
         self._renderer._renderer._program_cache = make_program_cache(pr)
@@ -678,7 +674,3 @@ class V2SampleGenerator:
         self.scene_renderer.close()
         self.depth_renderer.close()
         self.source_renderer.close()
-
-
-def with_crop_size(cfg: V2Config, crop_size: int) -> V2Config:
-    return replace(cfg, crop_size=crop_size)
