@@ -154,8 +154,12 @@ build_image() {
   # Debian's pip and apt read the system bundle, at the same path in the base.
   if [[ -n $CA_BUNDLE ]]; then ca=(--volume "$CA_BUNDLE:$HOST_CA_BUNDLE:ro"); fi
   # --format docker: the OCI format has no HEALTHCHECK and would drop it.  --pull=never: the
-  # base is local.  --layers: a rebuild reuses every unchanged step.
-  run "${BUILDAH[@]}" bud --format docker --isolation chroot --layers --pull=never "${ca[@]}" \
+  # base is local.  --layers: one layer per instruction, as `docker build` makes them.
+  # --no-cache: Debian bookworm's buildah (1.28) reuses a cached `RUN --mount=type=bind,from=<stage>`
+  # layer even when that stage changed (containers/buildah#4522 and #6609, fixed upstream in
+  # 2026), which kept the previous build's wheels here; so every build runs every step (the base
+  # image stays cached).
+  run "${BUILDAH[@]}" bud --format docker --isolation chroot --layers --no-cache --pull=never "${ca[@]}" \
     --build-arg "PYTHON_IMAGE=$BASE_IMAGE" --tag "$IMAGE" --file "$ROOT/Dockerfile" "$ROOT"
 }
 

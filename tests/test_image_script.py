@@ -97,7 +97,9 @@ def test_build_runs_the_dockerfile_in_docker_format_on_the_local_base(cache):
     lines = commands("build", GMFLOW_IMAGE_CACHE=cache, CA_BUNDLE="")
     bud = only(lines, " bud ")
     # The OCI format has no HEALTHCHECK: docker format keeps it.
-    for flag in ("--format docker", "--isolation chroot", "--pull=never", f"--build-arg PYTHON_IMAGE={BASE}",
+    # --no-cache: buildah 1.28 reuses a stale `RUN --mount=...,from=builder` layer otherwise.
+    for flag in ("--format docker", "--isolation chroot", "--layers", "--no-cache", "--pull=never",
+                 f"--build-arg PYTHON_IMAGE={BASE}",
                  f"--file {REPO_ROOT}/Dockerfile", "--tag gmflow-refiner:0.1.0"):
         assert flag in bud, flag
     assert bud.endswith(str(REPO_ROOT)) and "--volume" not in bud
