@@ -97,6 +97,29 @@ class ClosedLoop:
         return list(self.calls)
 
 
+def lost_at_sigterm(calls: list[Call], t_signal: float) -> list[str]:
+    """The calls of a load that SIGTERM at ``t_signal`` treated wrongly (empty: none lost).
+
+    Every call ends OK, RESOURCE_EXHAUSTED, or UNAVAILABLE refused before any work; a call in
+    flight at the signal was admitted (so it completed) or refused by admission (full, or
+    closing), nothing in between."""
+    wrong = []
+    for c in calls:
+        if c.code == CANCELLED:
+            # the transport's own refusal of a call that reached it as it closed: sent after
+            # SIGTERM and never admitted (no compute), so nothing admitted was lost
+            if not (c.start > t_signal and c.compute_s == 0.0 and c.end - c.start < 0.5):
+                wrong.append(f"CANCELLED after computing or before the signal: {c}")
+        elif c.code not in (OK, EXHAUSTED, UNAVAILABLE):
+            wrong.append(f"{c.code.name}: {c.details}")
+        elif c.code == UNAVAILABLE and not any(s in c.details for s in REFUSED_UP_FRONT):
+            wrong.append(f"UNAVAILABLE, not refused up front: {c.details}")
+    spanning = [c for c in calls if c.start < t_signal < c.end]
+    wrong += [f"in flight at SIGTERM and dropped: {c}" for c in spanning
+              if not (c.code in (OK, EXHAUSTED) or "shutting down" in c.details)]
+    return wrong
+
+
 @pytest.fixture(scope="module")
 def scene(demo_catalog):
     return make_scenes(demo_catalog, 1, seed=51)[0]
@@ -176,19 +199,7 @@ def test_sigterm_under_load_loses_no_admitted_call(shipped_model_dir, scene):
 
     assert exit_code == 0, log[-2000:]
     assert t_exit - t_signal < GRACE_S + 2.0
-    for c in calls:
-        if c.code == CANCELLED:
-            # the transport's own refusal of a call that reached it as it closed: sent after
-            # SIGTERM and never admitted (no compute), so nothing admitted was lost
-            assert c.start > t_signal and c.compute_s == 0.0 and c.end - c.start < 0.5, c
-            continue
-        assert c.code in (OK, EXHAUSTED, UNAVAILABLE), f"{c.code.name}: {c.details}"
-        if c.code == UNAVAILABLE:  # refused before any work, never dropped half-way
-            assert any(s in c.details for s in REFUSED_UP_FRONT), c.details
-    # A call in flight at SIGTERM was admitted (so it completes) or refused by admission
-    # (full, or closing); nothing in between.
-    spanning = [c for c in calls if c.start < t_signal < c.end]
-    assert all(c.code in (OK, EXHAUSTED) or "shutting down" in c.details for c in spanning), spanning
+    assert not lost_at_sigterm(calls, t_signal)
     completed_in_drain = [c for c in calls if c.code == OK and c.end > t_signal]
     assert completed_in_drain, "the admitted calls at SIGTERM must complete during the drain"
     assert all(c.latency < DEADLINE_S for c in calls)
