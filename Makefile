@@ -7,7 +7,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 PIP := $(PY) -m pip --disable-pip-version-check -q
 
-.PHONY: run test test-fast lint venv venv-dev proto clean-venv image image-test
+.PHONY: run test test-fast lint venv venv-dev proto clean-venv image image-test reliability
 
 # Runtime only (what the Docker image carries): no torch.
 $(VENV)/.runtime: pyproject.toml
@@ -44,6 +44,11 @@ image:
 
 image-test: $(VENV)/.dev
 	PYTHON=$(PY) scripts/image.sh build test
+
+# The reliability suite at production scale, about an hour of both cores (docs/reliability.md);
+# ARGS="--scale 0.02" for a few minutes' check. Not part of `make test`.
+reliability: $(VENV)/.dev
+	$(PY) -m tests.reliability.run $(ARGS)
 
 proto: $(VENV)/.dev
 	PYTHON=$(PY) scripts/gen_proto.sh
