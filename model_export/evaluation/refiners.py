@@ -139,7 +139,7 @@ def make_refiner(cfg: EvalConfig,
     if cfg.method == "init":
         return InitialPoses()
     if cfg.method == "classical":
-        return ShardClassicalRefiner()
+        return ShardClassicalRefiner(objects=objects)
     if cfg.backend == "onnx" and cfg.full_image_passes:
         if objects is None:
             raise ValueError("--passes and --polish render the objects again: a BOP set needs --meshes "
