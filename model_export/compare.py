@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from model_export.evaluation.report import visibility_masks
+from model_export.textures import APPEARANCE_CLASSES
 from model_export.sweeps import markdown_table
 
 
@@ -47,9 +48,26 @@ def mcnemar_exact(only_a: int, only_b: int) -> float:
     return min(1.0, 2.0 * tail)
 
 
+def shard_appearance(folder: str | Path, count: int) -> np.ndarray:
+    """The ``appearance_class`` of a benchmark's first ``count`` samples, in shard order (the
+    order evaluation reads them in), for the rows by appearance."""
+    shards = sorted(Path(folder).glob("shard_*.npz"))
+    classes = []
+    for path in shards:
+        with np.load(path) as z:
+            if "appearance_class" not in z.files:
+                raise ValueError(f"{path} has no appearance_class (not a generator-v2 set)")
+            classes.append(z["appearance_class"])
+    classes = np.concatenate(classes) if classes else np.zeros(0, np.int8)
+    if len(classes) < count:
+        raise ValueError(f"{folder} holds {len(classes)} samples, the error files {count}")
+    return classes[:count]
+
+
 def paired_rows(a: dict[str, np.ndarray], b: dict[str, np.ndarray], iterations: int,
-                threshold: float = 0.1) -> list[dict]:
-    """One row per subset (all, then the visible-fraction bins) at N = ``iterations``."""
+                threshold: float = 0.1, appearance: np.ndarray | None = None) -> list[dict]:
+    """One row per subset (all, the visible-fraction bins, then, given each sample's
+    ``appearance`` class, the appearance classes) at N = ``iterations``."""
     if a["add"].shape[0] != b["add"].shape[0] or not np.allclose(a["diameter"], b["diameter"]) \
             or not np.allclose(a["visib"], b["visib"]):
         raise ValueError("the two error files are not of the same samples (count, diameters or visibility differ)")
@@ -58,7 +76,10 @@ def paired_rows(a: dict[str, np.ndarray], b: dict[str, np.ndarray], iterations: 
             raise ValueError(f"{name} has no N={iterations} column (evaluated up to N={e['add'].shape[1] - 1})")
     ok_a = a["add"][:, iterations] < threshold * a["diameter"]
     ok_b = b["add"][:, iterations] < threshold * b["diameter"]
-    subsets = visibility_masks(a["visib"]).items()
+    subsets = dict(visibility_masks(a["visib"]))
+    if appearance is not None:
+        subsets.update({f"appearance {name}": appearance == c for c, name in enumerate(APPEARANCE_CLASSES)})
+    subsets = subsets.items()
     rows = []
     for name, sel in subsets:
         only_a, only_b = int(np.sum(ok_a[sel] & ~ok_b[sel])), int(np.sum(~ok_a[sel] & ok_b[sel]))
@@ -87,10 +108,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--iterations", default="4", help="comma-separated N to compare at")
     parser.add_argument("--threshold", type=float, default=0.1, help="ADD threshold in diameters")
     parser.add_argument("--labels", default="A,B", help="two comma-separated column labels")
+    parser.add_argument("--data", default="", help="the benchmark's shard folder: rows by appearance class too "
+                                                   "(generator-v2 sets)")
     args = parser.parse_args(argv)
     label_a, _, label_b = args.labels.partition(",")
     a, b = load_errors(args.a), load_errors(args.b)
-    rows = [r for n in args.iterations.split(",") for r in paired_rows(a, b, int(n), args.threshold)]
+    appearance = shard_appearance(args.data, len(a["add"])) if args.data else None
+    rows = [r for n in args.iterations.split(",") for r in paired_rows(a, b, int(n), args.threshold, appearance)]
     print(markdown(rows, label_a, label_b or "B", args.threshold))
 
 

@@ -57,3 +57,18 @@ def test_cli_reads_evaluation_folders_and_prints_the_table(tmp_path, capsys) -> 
     np.savez(tmp_path / "bad.npz", add=np.zeros((3, 5)))
     with pytest.raises(ValueError, match="not an evaluation errors file"):
         compare.load_errors(tmp_path / "bad.npz")
+
+
+def test_paired_rows_by_appearance_class_from_the_shards(tmp_path) -> None:
+    visib = [0.9] * 6
+    a = _errors([True, True, False, True, False, True], visib)
+    b = _errors([False, True, False, True, True, True], visib)
+    np.savez(tmp_path / "shard_00000.npz", appearance_class=np.array([0, 0, 1, 1], np.int8))
+    np.savez(tmp_path / "shard_00001.npz", appearance_class=np.array([2, 2, 0], np.int8))
+    classes = compare.shard_appearance(tmp_path, 6)  # the first 6 of 7, in shard order
+    assert classes.tolist() == [0, 0, 1, 1, 2, 2]
+    rows = {r["subset"]: r for r in compare.paired_rows(a, b, iterations=4, appearance=classes)}
+    assert rows["appearance textured"]["samples"] == 2 and rows["appearance textured"]["only_a"] == 1
+    assert rows["appearance flat"]["only_b"] == 1 and rows["appearance weak"]["only_a"] == 0
+    with pytest.raises(ValueError, match="holds 7 samples"):
+        compare.shard_appearance(tmp_path, 8)
