@@ -16,6 +16,8 @@ from model_export.synth import SHARD_KEYS, write_shard
 from model_export.synth_v2 import (BENCHMARK_OBJECT_SEED_OFFSET, V2_KEYS, V2Config, V2SampleGenerator, apply_sensor,
                                    kelvin_to_rgb, make_generated_object, synth_v2_config)
 from model_export.textures import APPEARANCE_CLASSES, HELD_OUT_TEXTURE_FAMILIES
+from model_export.track_v2 import export_objects, make_sequence, perturbed_start
+from service.catalog import ObjectCatalog
 from service.rendering import FIXED_LIGHTING, Renderer, SceneItem
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -164,9 +166,6 @@ def test_no_module_of_the_project_imports_a_reserved_asset_package():
 
 
 def test_tracking_sequences_are_deterministic_and_their_objects_load_as_a_bop_folder(tmp_path):
-    from model_export.track_v2 import export_objects, make_sequence, perturbed_start
-    from service.catalog import ObjectCatalog
-
     a, b = make_sequence(0, 5, frames=4), make_sequence(0, 5, frames=4)
     for x, y in zip(a.images, b.images):
         np.testing.assert_array_equal(x, y)
