@@ -20,8 +20,7 @@
 #   BATCH=2 INIT=models/gmflow-small/checkpoint.pt BUDGET_S=150 OUT=/tmp/device-rehearsal scripts/device_train.sh run
 set -euo pipefail
 
-SLIM_PATHS=(models/ablations models/gmflow-small-192 models/gmflow-small/encoder.onnx models/gmflow-small/step.onnx
-            models/gmflow-small-256/encoder.onnx models/gmflow-small-256/step.onnx)
+SLIM_PATHS=(models/ablations models/gmflow-small/encoder.onnx models/gmflow-small/step.onnx)
 # generator v2 also needs scikit-image (its bundled photos), shapely and mapbox-earcut (shapes) and
 # the DejaVu fonts (printed labels)
 WHEELS=(trimesh==4.12.2 pyrender-maintained==1.0.1 PyOpenGL==3.1.10 pyglet==2.1.19 freetype-py==2.5.1
@@ -60,7 +59,7 @@ unslim() {
 
 run() {  # on the GPU machine (or, with DEVICE=cpu, a rehearsal here)
     local out=${OUT:?"\$OUT is where the results go"}
-    local crop=${CROP:-256} device=${DEVICE:-cuda} workers=${WORKERS:-14}
+    local crop=${CROP:-128} device=${DEVICE:-cuda} workers=${WORKERS:-14}
     local budget=${BUDGET_S:-540}  # seconds this command may take in all (the command's limit there is 600)
     local init=${INIT:-models/gmflow-small/checkpoint.pt}
     local train_split=${TRAIN_SPLIT:-train-v2} occ_split=${OCC_SPLIT:-train-v2-occluded}

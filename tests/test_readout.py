@@ -182,18 +182,11 @@ def test_a_manifest_naming_an_unknown_readout_is_refused(tmp_path):
         OnnxRefinerModel(folder)
 
 
-@pytest.mark.parametrize("name, readout", [("gmflow-small", "flow_pnp_visible_aligned"),
-                                            ("gmflow-small-192", "flow_pnp_visible_aligned"),
-                                            ("gmflow-small-256", "flow_pnp_visible_aligned")])
-def test_the_shipped_models_name_their_readout(name, readout):
-    """A fit only where it was measured better: 256², the aligned fit 74.8 % against the fit's
-    67.7, flow_pnp's 64.3 and the head's 59.5 at N = 4
-    (models/gmflow-small-256/paired-visible-vs-aligned.md, paired-flow-pnp-vs-visible.md); 192²,
-    69.0 against the fit's 63.2 and the head's 59.3 % (models/gmflow-small-192/
-    paired-visible-vs-aligned.md, paired-head-vs-visible.md); 128², the default, 63.7 against the
-    head's 50.7 % (models/gmflow-small/paired-head-vs-aligned.md), for 17 % more end-to-end
-    latency (docs/results/bench/bench_readouts_128.txt)."""
-    assert OnnxRefinerModel(REPO_ROOT / "models" / name).spec.pose_readout == readout
+def test_the_shipped_model_names_its_readout():
+    """The aligned fit where it was measured better: 63.7 against the head's 50.7 % on synth-v1
+    at N = 4 (models/gmflow-small/paired-head-vs-aligned.md), for 17 % more end-to-end latency
+    (docs/results/bench/bench_readouts_128.txt)."""
+    assert OnnxRefinerModel(REPO_ROOT / "models" / "gmflow-small").spec.pose_readout == "flow_pnp_visible_aligned"
 
 
 def test_evaluate_refuses_a_readout_where_there_is_no_loop():
