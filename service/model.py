@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from service.calibration import ScoreCalibration, calibration_path
 from service.errors import ModelError
 from service.readout import check_readout
 
@@ -67,6 +68,9 @@ class OnnxRefinerModel:
             if actual != expected:
                 raise ModelError(f"model file {path.name} fails its sha256 check "
                                  f"(manifest {expected[:12]}…, file {actual[:12]}…)")
+        # the score's fitted parameters (service.calibration), sha256-checked above like the graphs
+        calibration = calibration_path(self.dir, self.manifest)
+        self.score_calibration = ScoreCalibration.load(calibration) if calibration else None
         available = ort.get_available_providers()
         wanted = providers or ["CPUExecutionProvider"]
         unknown = [p for p in wanted if p not in available]

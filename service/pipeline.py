@@ -24,12 +24,14 @@ from typing import Callable, Iterator, Sequence
 import numpy as np
 
 from service import geometry as geo
+from service.calibration import Scorer, make_scorer
 from service.catalog import ObjectCatalog
 from service.classical import ClassicalConfig, ClassicalRefiner, RigidObject, polish_config
 from service.errors import InvalidArgument
 from service.model import OnnxRefinerModel
 from service.readout import cells_to_fit, confirmed_cells, make_readout
 from service.rendering import FIXED_LIGHTING, RendererPool, SceneItem
+from service.score_features import ScoreInputs
 
 # Score = exp(-consistency / SCORE_SCALE_PX) x the share of rendered cells the image confirms:
 # consistency is the mean disagreement (crop pixels) between the network's last intermediate
@@ -41,6 +43,11 @@ SCORE_SCALE_PX = 2.0
 class RefineTarget:
     object_id: str
     initial_pose: np.ndarray  # 4x4 object-to-camera
+    # return the start pose where the score stage judges it better than the refined one (service.calibration)
+    never_worse: bool = False
+    # the object has symmetries, so a correct pose is one within 0.1 d by ADD-S (the score says which);
+    # RefinementPipeline.prepare sets it from the catalog
+    symmetric: bool = False
 
 
 @dataclass(frozen=True)
@@ -60,10 +67,13 @@ class RefinementResult:
     object_id: str
     pose: np.ndarray  # 4x4 object-to-camera, original camera frame
     trace: list[np.ndarray]  # pose after each iteration (when asked)
-    score: float  # in [0, 1], see SCORE_SCALE_PX
+    score: float  # in [0, 1], of the scorer's kind (service.calibration)
     flow_consistency_px: float
     passes: int = 1  # render-and-refine passes run for this object
     polish_updates: int = 0  # classical polish iterations that moved the pose
+    initial_better: bool = False  # the last pass's start pose was judged better than where it ended
+    initial_kept: bool = False  # ``pose`` is the request's initial pose, kept by the never-worse guard
+    never_worse: bool = False  # the guard applied (the target's never_worse)
 
 
 @dataclass
@@ -119,16 +129,23 @@ class RefinementLoop:
     the model and the readout, nothing that crops or renders.  :class:`RefinementPipeline`
     runs it on what it prepares; the evaluation runs it on a benchmark's stored crops and renders."""
 
-    def __init__(self, model: OnnxRefinerModel, pose_readout: str | None = None) -> None:
+    def __init__(self, model: OnnxRefinerModel, pose_readout: str | None = None, scorer: Scorer | None = None) -> None:
         self.model = model
         # which pose each step reports (service.readout); None = the model manifest's
         self.readout = make_readout(pose_readout or model.spec.pose_readout)
         self.size = model.spec.input_size
+        # the score stage: the model folder's calibration where it was fitted for this readout
+        self.scorer = scorer or make_scorer(model.score_calibration, self.readout.name)
 
     @property
     def pose_readout(self) -> str:
         """The readout's name (service.readout.READOUTS)."""
         return self.readout.name
+
+    @property
+    def score_kind(self) -> str:
+        """What the results' ``score`` means (service.calibration)."""
+        return self.scorer.kind
 
     def iterate(
         self,
@@ -150,6 +167,7 @@ class RefinementLoop:
         hc = self.size // self.model.spec.flow_stride
         flow = np.zeros((b, 2, hc, hc), dtype=np.float32)
         poses = [p.target.initial_pose.copy() for p in prepared]  # the head's: they drive the loop
+        before_last = list(poses)  # the head's before the last step (how far the last step moved is a score feature)
         reported = [pose.copy() for pose in poses]  # the readout's (service.readout)
         traces: list[list[np.ndarray]] = [[] for _ in prepared]
         flow_inter = flow
@@ -164,11 +182,12 @@ class RefinementLoop:
             with times.stage("project"):
                 next_flow = np.empty_like(flow)
                 for i, p in enumerate(prepared):
+                    before_last[i] = poses[i]
                     poses[i] = geo.apply_pose_update(poses[i], out["rot6d"][i], out["trans_update"][i], p.K_crop)
                     last = k == iterations - 1
                     if return_trace or last:
                         # the score reuses the last reading's confirmed cells (where the readout
-                        # did not need them, object_score finds them, in the score stage)
+                        # did not need them, the score stage finds them)
                         reading = self.readout.read(p, flow_inter[i], poses[i], k + 1, last)
                         reported[i], confirmed[i] = reading.pose, reading.confirmed
                     if return_trace:
@@ -185,16 +204,27 @@ class RefinementLoop:
                         if return_trace:
                             traces[i][-1] = reported[i].copy()
         with times.stage("score"):
-            results = []
-            for i, p in enumerate(prepared):
-                if iterations:
-                    # the head's reported pose has its flow already (the last projection)
-                    pose_flow = pose_flows[i] if self.readout.reports_head_pose else None
-                    score, consistency = object_score(p, reported[i], flow_inter[i], confirmed[i], pose_flow)
-                else:
-                    score, consistency = 0.0, float("nan")
-                results.append(RefinementResult(p.target.object_id, reported[i], traces[i], score, consistency))
+            results = [self._scored(p, reported[i], poses[i], before_last[i], flow_inter[i], confirmed[i],
+                                    pose_flows[i], traces[i]) if iterations else
+                       RefinementResult(p.target.object_id, reported[i], traces[i], 0.0, float("nan"),
+                                        never_worse=p.target.never_worse)
+                       for i, p in enumerate(prepared)]
         return results, times, iterations
+
+    def _scored(self, p: PreparedObject, pose: np.ndarray, head_pose: np.ndarray, before_last: np.ndarray,
+                flow_inter: np.ndarray, confirmed: np.ndarray | None, head_flow: np.ndarray,
+                trace: list[np.ndarray]) -> RefinementResult:
+        """One object's result: the scorer's assessment of the returned pose, and the start pose
+        instead where the target asks for the never-worse guard and the start is judged better."""
+        # the head's reported pose has its flow already (the last projection)
+        inputs = score_inputs(p, pose, head_pose, before_last, flow_inter, confirmed,
+                              head_flow if self.readout.reports_head_pose else None)
+        verdict = self.scorer.assess(inputs)
+        result = RefinementResult(p.target.object_id, pose, trace, verdict.score, inputs.consistency_px,
+                                  initial_better=verdict.initial_better, never_worse=p.target.never_worse)
+        if p.target.never_worse and verdict.initial_better:
+            return replace(result, pose=p.target.initial_pose.copy(), score=verdict.initial_score, initial_kept=True)
+        return result
 
 
 
@@ -221,9 +251,15 @@ class RefinementPipeline:
         """The loop's readout's name (service.readout.READOUTS)."""
         return self.loop.pose_readout
 
+    @property
+    def score_kind(self) -> str:
+        """What the results' ``score`` means (service.calibration)."""
+        return self.loop.score_kind
+
     def prepare(self, image: np.ndarray, K: np.ndarray, target: RefineTarget, times: StageTimes,
                 field_prefix: str = "initial_pose") -> PreparedObject:
         obj = self.catalog.get(target.object_id)
+        target = replace(target, symmetric=bool(obj.info.symmetric))
         pose0 = target.initial_pose
         with times.stage("crop"):
             h, w = image.shape[:2]
@@ -295,6 +331,9 @@ class RefinementPipeline:
         out = []
         for r in results:
             check()
+            if r.initial_kept:
+                out.append(r)  # the never-worse guard's answer stands: the initial pose, unpolished
+                continue
             with times.stage("polish"):
                 obj = self.catalog.get(r.object_id)
                 rigid = RigidObject(key=r.object_id, mesh=obj.mesh, points=obj.points, diameter=obj.info.diameter)
@@ -328,15 +367,18 @@ class RefinementPipeline:
         check()
         again: list[tuple[int, PreparedObject]] = []
         for i, r in enumerate(results):
+            if r.initial_kept:
+                continue  # the guard kept the start pose: a pass from there would repeat this one
             try:
-                again.append((i, self.prepare(image, K, RefineTarget(r.object_id, r.pose), times)))
+                again.append((i, self.prepare(image, K, RefineTarget(r.object_id, r.pose, r.never_worse), times)))
             except InvalidArgument:
                 pass  # keep this result: a pass from here would have nothing to compare
         out = list(results)
         if again:
             more, _, _ = self.iterate([p for _, p in again], iterations, return_trace, check, times)
             for (i, _), r in zip(again, more):
-                out[i] = replace(r, trace=results[i].trace + r.trace, passes=results[i].passes + 1)
+                # a later pass that keeps its start returns the previous pass's pose, not the request's initial one
+                out[i] = replace(r, trace=results[i].trace + r.trace, passes=results[i].passes + 1, initial_kept=False)
         return out, len(again)
 
     def iterate(
@@ -349,6 +391,21 @@ class RefinementPipeline:
     ) -> tuple[list[RefinementResult], StageTimes, int]:
         """:meth:`RefinementLoop.iterate`: the network loop on objects already cropped and rendered."""
         return self.loop.iterate(prepared, iterations, return_trace, check, times)
+
+
+def score_inputs(p: PreparedObject, pose: np.ndarray, head_pose: np.ndarray, before_last: np.ndarray,
+                 flow_inter: np.ndarray, confirmed: np.ndarray | None = None,
+                 pose_flow: np.ndarray | None = None) -> ScoreInputs:
+    """What the score stage assesses for ``pose`` (4x4 T_co) of ``p``: the head's pose after and
+    before the last step, the last step's ``flow_inter`` (2, S/s, S/s), the confirmed cells and
+    the pose's coarse flow (S/s, S/s, 2), both computed here unless given, and the former score."""
+    if confirmed is None:  # the readout did not need them; the score does
+        confirmed = confirmed_cells(p.projector, flow_inter, p.render_rgb, p.target_crop)
+    if pose_flow is None:
+        pose_flow = p.projector.coarse_flow(pose)
+    score, consistency = confirmed_score(flow_inter, pose_flow, p.projector, confirmed)
+    return ScoreInputs(p, pose, head_pose, before_last, flow_inter, confirmed, pose_flow, consistency, score,
+                       p.target.symmetric)
 
 
 def object_score(p: PreparedObject, pose: np.ndarray, flow_inter: np.ndarray, confirmed: np.ndarray | None = None,

@@ -221,7 +221,8 @@ def test_the_readout_changes_what_is_reported_not_the_loop(tmp_path):
 
 def test_the_score_drops_where_the_image_does_not_show_the_object(tmp_path):
     """The same renders refined against their crops and against noise: where nothing in the
-    image confirms the object, the score falls to ~0 whatever the flow agrees with."""
+    image confirms the object, the score falls to ~0 whatever the flow agrees with (the
+    calibrated score: below 0.1, the chance of a correct pose that the image shows nothing of)."""
     size = json.loads((model_dir() / "manifest.json").read_text())["input_size"]
     write_shard((replace(synth_v1_config(), num_shapes=2, crop_size=size), 98, 0, 4, str(tmp_path), False))
     batch = {k: v for k, v in load_benchmark(tmp_path).items() if k != "_shards"}
@@ -229,7 +230,7 @@ def test_the_score_drops_where_the_image_does_not_show_the_object(tmp_path):
     seen, _, _ = refiner.pipeline.iterate(refiner.prepared(batch), 4)
     noise = np.random.default_rng(0).integers(0, 256, size=batch["target"].shape, dtype=np.uint8)
     unseen, _, _ = refiner.pipeline.iterate(refiner.prepared(batch | {"target": noise}), 4)
-    assert max(u.score for u in unseen) < 0.01
+    assert max(u.score for u in unseen) < 0.1
     assert all(r.score > u.score for r, u in zip(seen, unseen))
     assert np.mean([r.score for r in seen]) > 0.05
 
