@@ -50,6 +50,13 @@ class ServerConfig:
     # unset (0 = off): DIS flow + PnP at 256 px, sharper depth on well-visible objects (README).
     default_polish_iterations: int = 0
     max_polish_iterations: int = 3
+    # A request that leaves never_worse unset gets this: return the initial pose where it is judged
+    # better than the refined one (docs/api.md, "Never worse").
+    never_worse: bool = False
+    # A TrackPose frame whose score falls below this is reported lost and keeps the last trusted
+    # pose (docs/api.md, "Tracking a lost object"): for the p_add_0.1d score, a pose right less than
+    # one time in ten; 0 = never lost.
+    track_lost_score: float = 0.1
     # Which pose each step reports (service.readout.READOUTS); "" = the model manifest's.  E.g.
     # flow_pnp_visible_aligned on the default model: more accurate, slower (README "Model").
     pose_readout: str = ""

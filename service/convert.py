@@ -106,14 +106,20 @@ def timings_to_proto(times: StageTimes, total_ms: float) -> pb.StageTimings:
     ms = times.ms
     return pb.StageTimings(queue_ms=ms["queue"], decode_ms=ms["decode"], crop_ms=ms["crop"], render_ms=ms["render"],
                            encode_ms=ms["encode"], step_ms=ms["step"], project_ms=ms["project"], score_ms=ms["score"],
-                           polish_ms=ms["polish"], align_ms=ms["align"], total_ms=total_ms)
+                           polish_ms=ms["polish"], align_ms=ms["align"], contour_ms=ms["contour"], total_ms=total_ms)
 
 
-def target_from(object_id: str, pose: pb.Pose, id_field: str, pose_field: str) -> RefineTarget:
-    return RefineTarget(object_id_from(object_id, id_field), pose_from_proto(pose, pose_field))
+def target_from(object_id: str, pose: pb.Pose, id_field: str, pose_field: str, never_worse: bool = False) -> RefineTarget:
+    return RefineTarget(object_id_from(object_id, id_field), pose_from_proto(pose, pose_field), never_worse)
+
+
+def optional_bool_from(message, field: str, default: bool) -> bool:
+    """A proto3 ``optional bool`` such as ``never_worse``: unset means the server default."""
+    return bool(getattr(message, field)) if message.HasField(field) else default
 
 
 def result_to_object(result: RefinementResult) -> pb.RefinedObject:
     return pb.RefinedObject(object_id=result.object_id, pose=pose_to_proto(result.pose),
                             trace=[pose_to_proto(p) for p in result.trace], score=result.score,
-                            passes_run=result.passes, polish_updates=result.polish_updates)
+                            passes_run=result.passes, polish_updates=result.polish_updates,
+                            initial_kept=result.initial_kept, initial_better=result.initial_better)

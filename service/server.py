@@ -161,8 +161,8 @@ def _load(handle: ServerHandle) -> None:
         handle.servicer.attach(pipeline, catalog)
         handle.health.set("", health_pb2.HealthCheckResponse.SERVING)
         handle.health.set(SERVICE_NAME, health_pb2.HealthCheckResponse.SERVING)
-        log.info("ready: model %s, %d objects, %d workers, queue %d", model.spec.name, len(catalog.ids()),
-                 cfg.workers, cfg.queue_size)
+        log.info("ready: model %s, %d objects, %d workers, queue %d, score %s", model.spec.name, len(catalog.ids()),
+                 cfg.workers, cfg.queue_size, pipeline.score_kind)
         handle.ready.set()
     except BaseException as exc:  # noqa: BLE001 - reported through health and the log
         handle.failed.append(exc)
@@ -177,6 +177,8 @@ def create_server(cfg: ServerConfig, load_in_background: bool = True) -> ServerH
                          f"0..--max-polish-iterations ({cfg.max_polish_iterations})")
     if cfg.keepalive_s > 0 and cfg.keepalive_timeout_s <= 0:
         raise ValueError(f"--keepalive-timeout-s {cfg.keepalive_timeout_s} must be > 0 while --keepalive-s is on")
+    if not 0.0 <= cfg.track_lost_score <= 1.0:
+        raise ValueError(f"--track-lost-score {cfg.track_lost_score} must be in 0..1 (0: never lost)")
     if cfg.max_streams < 0:
         raise ValueError(f"--max-streams {cfg.max_streams} must be >= 0 (0: TrackPose refused)")
     if cfg.pose_readout:
@@ -189,7 +191,8 @@ def create_server(cfg: ServerConfig, load_in_background: bool = True) -> ServerH
     limits = Limits(cfg.default_iterations, cfg.max_iterations, cfg.max_image_pixels, cfg.max_objects_per_request,
                     track_iterations=cfg.track_iterations, default_passes=cfg.default_passes,
                     max_passes=cfg.max_passes, default_polish_iterations=cfg.default_polish_iterations,
-                    max_polish_iterations=cfg.max_polish_iterations)
+                    max_polish_iterations=cfg.max_polish_iterations, never_worse=cfg.never_worse,
+                    track_lost_score=cfg.track_lost_score)
     streams = StreamSlots(cfg.max_streams)
     servicer = PoseRefinerServicer(limits, admission, telemetry, streams)
     # Threads for the admitted unary calls, the open streams and a reserve (EXTRA_THREADS) for

@@ -35,6 +35,8 @@ class Limits:
     max_passes: int = 4
     default_polish_iterations: int = 0
     max_polish_iterations: int = 3
+    never_worse: bool = False  # a request's never_worse when it leaves the field unset
+    track_lost_score: float = 0.0  # a TrackPose frame scoring below this is lost (keeps the last trusted pose)
 
 
 class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
@@ -50,6 +52,7 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
         self.model_sha = ""
         self.input_size = 0
         self.pose_readout = ""
+        self.score_kind = ""
 
     def attach(self, pipeline: RefinementPipeline, catalog: ObjectCatalog) -> None:
         self.pipeline, self.catalog = pipeline, catalog
@@ -57,6 +60,7 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
         self.model_sha = pipeline.model.spec.sha256
         self.input_size = pipeline.model.spec.input_size
         self.pose_readout = pipeline.pose_readout  # the manifest's unless --pose-readout overrides it
+        self.score_kind = pipeline.score_kind  # the model folder's calibration where it fits the readout
 
     # ------------------------------------------------------------ helpers
 
@@ -120,6 +124,7 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
         self.telemetry.iterations.inc(n * sum(r.passes for r in results))
         for r in results:
             self.telemetry.score.observe(r.score)
+        self.telemetry.initial_kept.inc(sum(r.initial_kept for r in results))
         return results, convert.timings_to_proto(times, 1e3 * (time.perf_counter() - t0)), n
 
     def _decoder(self, image_msg: pb.Image, camera_msg: pb.CameraIntrinsics):
@@ -135,14 +140,16 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
         self._check_object(catalog, request.object_id, "object_id")
         if not request.HasField("initial_pose"):
             raise InvalidArgument("initial_pose", "is required")
-        target = convert.target_from(request.object_id, request.initial_pose, "object_id", "initial_pose")
+        target = convert.target_from(request.object_id, request.initial_pose, "object_id", "initial_pose",
+                                     convert.optional_bool_from(request, "never_worse", self.limits.never_worse))
         options = self._options(request)
         results, timings, n = self._run(context, self._decoder(request.image, request.camera), [target], options,
                                         ["initial_pose"])
         r = results[0]
         return pb.RefinePoseResponse(pose=convert.pose_to_proto(r.pose), trace=[convert.pose_to_proto(p) for p in r.trace],
                                      timings=timings, score=r.score, iterations_run=n, request_id=request_id.get(),
-                                     model=self.model_name, passes_run=r.passes, polish_updates=r.polish_updates)
+                                     model=self.model_name, passes_run=r.passes, polish_updates=r.polish_updates,
+                                     initial_kept=r.initial_kept, initial_better=r.initial_better)
 
     def RefinePoses(self, request: pb.RefinePosesRequest, context) -> pb.RefinePosesResponse:
         _, catalog = self._ready()
@@ -157,7 +164,8 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
             if not obj.HasField("initial_pose"):
                 raise InvalidArgument(f"objects[{i}].initial_pose", "is required")
             targets.append(convert.target_from(obj.object_id, obj.initial_pose, f"objects[{i}].object_id",
-                                               f"objects[{i}].initial_pose"))
+                                               f"objects[{i}].initial_pose",
+                                               convert.optional_bool_from(obj, "never_worse", self.limits.never_worse)))
             prefixes.append(f"objects[{i}].initial_pose")
         options = self._options(request)
         results, timings, n = self._run(context, self._decoder(request.image, request.camera), targets, options,
@@ -188,10 +196,13 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
                              default_passes=self.limits.default_passes, max_passes=self.limits.max_passes,
                              default_polish_iterations=self.limits.default_polish_iterations,
                              max_polish_iterations=self.limits.max_polish_iterations,
-                             max_streams=self.streams.limit, pose_readout=self.pose_readout)
+                             max_streams=self.streams.limit, pose_readout=self.pose_readout,
+                             score_kind=self.score_kind, never_worse=self.limits.never_worse,
+                             track_lost_score=self.limits.track_lost_score)
 
     def TrackPose(self, request_iterator: Iterator[pb.TrackPoseRequest], context) -> Iterator[pb.TrackPoseResponse]:
-        """State per stream: object, camera message, refinement options and the last pose."""
+        """State per stream: object, camera message, refinement options, never-worse and the last
+        trusted pose (a frame scoring below --track-lost-score is lost and leaves it as it was)."""
         _, catalog = self._ready()
         release = self.streams.acquire()
         # Released when the generator ends or is closed, and by gRPC's callback when the call
@@ -214,6 +225,7 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
                     raise InvalidArgument("start.initial_pose", "is required")
                 state = {"object_id": start.object_id, "camera": start.camera,
                          "pose": convert.pose_from_proto(start.initial_pose, "start.initial_pose"),
+                         "never_worse": convert.optional_bool_from(start, "never_worse", self.limits.never_worse),
                          "options": RefineOptions(
                              iterations=self._iterations(start.iterations, self.limits.track_iterations),
                              polish_iterations=self._polish_iterations(start, "start.polish_iterations"))}
@@ -223,14 +235,19 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
             if state is None:
                 raise InvalidArgument(f"message[{index}]", "the first message of a TrackPose stream must be a start")
             frame = msg.frame
-            if frame.HasField("reset_pose"):
-                pose0 = convert.pose_from_proto(frame.reset_pose, "frame.reset_pose")
-            else:
-                pose0 = state["pose"]
+            if frame.HasField("reset_pose"):  # the client's seed is trusted until a frame scores above the threshold
+                state["pose"] = convert.pose_from_proto(frame.reset_pose, "frame.reset_pose")
             results, timings, n = self._run(context, self._decoder(frame.image, state["camera"]),
-                                            [RefineTarget(state["object_id"], pose0)], state["options"],
+                                            [RefineTarget(state["object_id"], state["pose"], state["never_worse"])],
+                                            state["options"],
                                             ["frame.reset_pose" if frame.HasField("reset_pose") else "tracked pose"])
-            state["pose"] = results[0].pose
-            yield pb.TrackPoseResponse(frame_id=frame.frame_id, pose=convert.pose_to_proto(results[0].pose),
-                                       score=results[0].score, timings=timings, iterations_run=n,
-                                       polish_updates=results[0].polish_updates)
+            r = results[0]
+            # Lost: keep the last trusted pose, so a stream that lost its object does not drift
+            # after the clutter; the next frame starts from there (the object may come back).
+            lost = r.score < self.limits.track_lost_score
+            if not lost:
+                state["pose"] = r.pose
+            self.telemetry.track_lost.inc(int(lost))
+            yield pb.TrackPoseResponse(frame_id=frame.frame_id, pose=convert.pose_to_proto(state["pose"]),
+                                       score=r.score, timings=timings, iterations_run=n,
+                                       polish_updates=r.polish_updates, lost=lost, initial_kept=r.initial_kept)

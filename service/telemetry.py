@@ -52,6 +52,10 @@ class Telemetry:
         self.iterations = Counter("gmflow_iterations", "Refinement iterations run", registry=r)
         self.score = Histogram("gmflow_score", "Quality score of returned poses",
                                buckets=(0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0), registry=r)
+        self.initial_kept = Counter("gmflow_initial_kept", "Objects whose initial pose the never-worse guard returned",
+                                    registry=r)
+        self.track_lost = Counter("gmflow_track_lost_frames", "TrackPose frames scored below --track-lost-score",
+                                  registry=r)
 
     def attach_live(self, read: Callable[[], dict[str, float]]) -> None:
         self.registry.register(_LiveGauges(read))

@@ -155,6 +155,8 @@ def test_pose_readout_flag_serves_the_head_readout(shipped_model_dir, scenes, de
         assert not np.array_equal(pose_array(aligned.pose), pose_array(head.pose))
         info = head_stub.GetServerInfo(pb.GetServerInfoRequest(), timeout=TIMEOUT_S)
         assert info.pose_readout == "head" and info.model == aligned.model
+        # the calibration was fitted for the aligned readout: the head readout serves the former score
+        assert info.score_kind == "confirmed_consistency"
         before, after = refine_errors(head_stub, demo_catalog, scenes[:10], TIMEOUT_S)
     improved = int(np.sum(after < before - MIN_GAIN_M))
     assert improved >= 8, f"only {improved}/10 improved: before {before}, after {after}"

@@ -36,8 +36,9 @@ class Video:
     initial_pose: np.ndarray  # perturbed pose of frame 0 (what the robot knows at start)
 
 
-def make_video(catalog, seed: int = 5) -> Video:
-    """The object turning about a fixed axis and drifting, on a fixed cluttered background."""
+def make_video(catalog, seed: int = 5, gone_from: int | None = None) -> Video:
+    """The object turning about a fixed axis and drifting, on a fixed cluttered background; from
+    frame ``gone_from`` on (if given) the object has left the image: only the background is seen."""
     rng = np.random.default_rng(seed)
     K = np.array([[FOCAL, 0, WIDTH / 2 - 0.5], [0, FOCAL, HEIGHT / 2 - 0.5], [0, 0, 1.0]])
     axis = rng.normal(size=3)
@@ -49,7 +50,8 @@ def make_video(catalog, seed: int = 5) -> Video:
     with Renderer(WIDTH, HEIGHT) as renderer:
         for _ in range(NUM_FRAMES):
             rendered = renderer.render([SceneItem(OBJECT_ID, mesh, pose)], K, WIDTH, HEIGHT, lighting=Lighting())
-            image = np.where(rendered.mask[..., None], rendered.rgb, backdrop).astype(np.float64)
+            gone = gone_from is not None and len(frames) >= gone_from
+            image = np.where(rendered.mask[..., None] & (not gone), rendered.rgb, backdrop).astype(np.float64)
             frames.append(np.clip(image + rng.normal(scale=3.0, size=image.shape), 0, 255).astype(np.uint8))
             poses.append(pose)
             pose = geo.make_pose(step_rotation @ pose[:3, :3], pose[:3, 3] + STEP_TRANSLATION_M)
@@ -159,6 +161,25 @@ def test_tracking_with_the_polish_follows_closer(shipped_model_dir, video, demo_
     summary = f"ADD (mm) N=4 {np.round(1e3 * plain, 1)}, + polish {np.round(1e3 * polished, 1)}"
     print("\n" + summary)
     assert polished.mean() < plain.mean(), summary
+
+
+def test_a_track_whose_object_leaves_the_image_is_lost_and_does_not_drift(stub, demo_catalog):
+    """Frames 0-3 show the object, 4-7 only the background: the empty frames are reported lost
+    and return the last trusted pose (frame 3's) unchanged; a reset_pose re-seeds the track."""
+    video = make_video(demo_catalog, gone_from=4)
+    requests = [start_message(video)] + [frame_message(video, i) for i in range(NUM_FRAMES)] + [
+        frame_message(video, 0, reset_pose=video.initial_pose)]
+    responses = list(stub.TrackPose(iter(requests), timeout=TIMEOUT_S))
+    info = stub.GetServerInfo(pb.GetServerInfoRequest(), timeout=TIMEOUT_S)
+    scores = [round(r.score, 3) for r in responses]
+    assert [r.lost for r in responses] == [False] * 4 + [True] * 4 + [False], f"scores {scores}"
+    assert all(r.score < info.track_lost_score for r in responses[4:8]), scores
+    trusted = pose_array(responses[3].pose)
+    for r in responses[4:8]:
+        np.testing.assert_array_equal(pose_array(r.pose), trusted)  # kept, not drifting over the background
+    diameter = demo_catalog.info(OBJECT_ID).diameter
+    assert pose_error(demo_catalog, OBJECT_ID, trusted, video.poses_gt[3]) < 0.1 * diameter
+    assert pose_error(demo_catalog, OBJECT_ID, pose_array(responses[8].pose), video.poses_gt[0]) < 0.1 * diameter
 
 
 def test_each_frame_is_refined_from_the_previous_result_and_reset_pose_restarts(stub, video):

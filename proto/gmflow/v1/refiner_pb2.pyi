@@ -45,7 +45,7 @@ class Pose(_message.Message):
     def __init__(self, rotation: _Optional[_Iterable[float]] = ..., translation: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class StageTimings(_message.Message):
-    __slots__ = ("queue_ms", "decode_ms", "crop_ms", "render_ms", "encode_ms", "step_ms", "project_ms", "score_ms", "total_ms", "polish_ms", "align_ms")
+    __slots__ = ("queue_ms", "decode_ms", "crop_ms", "render_ms", "encode_ms", "step_ms", "project_ms", "score_ms", "total_ms", "polish_ms", "align_ms", "contour_ms")
     QUEUE_MS_FIELD_NUMBER: _ClassVar[int]
     DECODE_MS_FIELD_NUMBER: _ClassVar[int]
     CROP_MS_FIELD_NUMBER: _ClassVar[int]
@@ -57,6 +57,7 @@ class StageTimings(_message.Message):
     TOTAL_MS_FIELD_NUMBER: _ClassVar[int]
     POLISH_MS_FIELD_NUMBER: _ClassVar[int]
     ALIGN_MS_FIELD_NUMBER: _ClassVar[int]
+    CONTOUR_MS_FIELD_NUMBER: _ClassVar[int]
     queue_ms: float
     decode_ms: float
     crop_ms: float
@@ -68,10 +69,11 @@ class StageTimings(_message.Message):
     total_ms: float
     polish_ms: float
     align_ms: float
-    def __init__(self, queue_ms: _Optional[float] = ..., decode_ms: _Optional[float] = ..., crop_ms: _Optional[float] = ..., render_ms: _Optional[float] = ..., encode_ms: _Optional[float] = ..., step_ms: _Optional[float] = ..., project_ms: _Optional[float] = ..., score_ms: _Optional[float] = ..., total_ms: _Optional[float] = ..., polish_ms: _Optional[float] = ..., align_ms: _Optional[float] = ...) -> None: ...
+    contour_ms: float
+    def __init__(self, queue_ms: _Optional[float] = ..., decode_ms: _Optional[float] = ..., crop_ms: _Optional[float] = ..., render_ms: _Optional[float] = ..., encode_ms: _Optional[float] = ..., step_ms: _Optional[float] = ..., project_ms: _Optional[float] = ..., score_ms: _Optional[float] = ..., total_ms: _Optional[float] = ..., polish_ms: _Optional[float] = ..., align_ms: _Optional[float] = ..., contour_ms: _Optional[float] = ...) -> None: ...
 
 class RefinePoseRequest(_message.Message):
-    __slots__ = ("object_id", "image", "camera", "initial_pose", "iterations", "return_trace", "request_id", "passes", "polish_iterations")
+    __slots__ = ("object_id", "image", "camera", "initial_pose", "iterations", "return_trace", "request_id", "passes", "polish_iterations", "never_worse")
     OBJECT_ID_FIELD_NUMBER: _ClassVar[int]
     IMAGE_FIELD_NUMBER: _ClassVar[int]
     CAMERA_FIELD_NUMBER: _ClassVar[int]
@@ -81,6 +83,7 @@ class RefinePoseRequest(_message.Message):
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
     PASSES_FIELD_NUMBER: _ClassVar[int]
     POLISH_ITERATIONS_FIELD_NUMBER: _ClassVar[int]
+    NEVER_WORSE_FIELD_NUMBER: _ClassVar[int]
     object_id: str
     image: Image
     camera: CameraIntrinsics
@@ -90,10 +93,11 @@ class RefinePoseRequest(_message.Message):
     request_id: str
     passes: int
     polish_iterations: int
-    def __init__(self, object_id: _Optional[str] = ..., image: _Optional[_Union[Image, _Mapping]] = ..., camera: _Optional[_Union[CameraIntrinsics, _Mapping]] = ..., initial_pose: _Optional[_Union[Pose, _Mapping]] = ..., iterations: _Optional[int] = ..., return_trace: _Optional[bool] = ..., request_id: _Optional[str] = ..., passes: _Optional[int] = ..., polish_iterations: _Optional[int] = ...) -> None: ...
+    never_worse: bool
+    def __init__(self, object_id: _Optional[str] = ..., image: _Optional[_Union[Image, _Mapping]] = ..., camera: _Optional[_Union[CameraIntrinsics, _Mapping]] = ..., initial_pose: _Optional[_Union[Pose, _Mapping]] = ..., iterations: _Optional[int] = ..., return_trace: _Optional[bool] = ..., request_id: _Optional[str] = ..., passes: _Optional[int] = ..., polish_iterations: _Optional[int] = ..., never_worse: _Optional[bool] = ...) -> None: ...
 
 class RefinePoseResponse(_message.Message):
-    __slots__ = ("pose", "trace", "timings", "score", "iterations_run", "request_id", "model", "passes_run", "polish_updates")
+    __slots__ = ("pose", "trace", "timings", "score", "iterations_run", "request_id", "model", "passes_run", "polish_updates", "initial_kept", "initial_better")
     POSE_FIELD_NUMBER: _ClassVar[int]
     TRACE_FIELD_NUMBER: _ClassVar[int]
     TIMINGS_FIELD_NUMBER: _ClassVar[int]
@@ -103,6 +107,8 @@ class RefinePoseResponse(_message.Message):
     MODEL_FIELD_NUMBER: _ClassVar[int]
     PASSES_RUN_FIELD_NUMBER: _ClassVar[int]
     POLISH_UPDATES_FIELD_NUMBER: _ClassVar[int]
+    INITIAL_KEPT_FIELD_NUMBER: _ClassVar[int]
+    INITIAL_BETTER_FIELD_NUMBER: _ClassVar[int]
     pose: Pose
     trace: _containers.RepeatedCompositeFieldContainer[Pose]
     timings: StageTimings
@@ -112,15 +118,19 @@ class RefinePoseResponse(_message.Message):
     model: str
     passes_run: int
     polish_updates: int
-    def __init__(self, pose: _Optional[_Union[Pose, _Mapping]] = ..., trace: _Optional[_Iterable[_Union[Pose, _Mapping]]] = ..., timings: _Optional[_Union[StageTimings, _Mapping]] = ..., score: _Optional[float] = ..., iterations_run: _Optional[int] = ..., request_id: _Optional[str] = ..., model: _Optional[str] = ..., passes_run: _Optional[int] = ..., polish_updates: _Optional[int] = ...) -> None: ...
+    initial_kept: bool
+    initial_better: bool
+    def __init__(self, pose: _Optional[_Union[Pose, _Mapping]] = ..., trace: _Optional[_Iterable[_Union[Pose, _Mapping]]] = ..., timings: _Optional[_Union[StageTimings, _Mapping]] = ..., score: _Optional[float] = ..., iterations_run: _Optional[int] = ..., request_id: _Optional[str] = ..., model: _Optional[str] = ..., passes_run: _Optional[int] = ..., polish_updates: _Optional[int] = ..., initial_kept: _Optional[bool] = ..., initial_better: _Optional[bool] = ...) -> None: ...
 
 class ObjectPose(_message.Message):
-    __slots__ = ("object_id", "initial_pose")
+    __slots__ = ("object_id", "initial_pose", "never_worse")
     OBJECT_ID_FIELD_NUMBER: _ClassVar[int]
     INITIAL_POSE_FIELD_NUMBER: _ClassVar[int]
+    NEVER_WORSE_FIELD_NUMBER: _ClassVar[int]
     object_id: str
     initial_pose: Pose
-    def __init__(self, object_id: _Optional[str] = ..., initial_pose: _Optional[_Union[Pose, _Mapping]] = ...) -> None: ...
+    never_worse: bool
+    def __init__(self, object_id: _Optional[str] = ..., initial_pose: _Optional[_Union[Pose, _Mapping]] = ..., never_worse: _Optional[bool] = ...) -> None: ...
 
 class RefinePosesRequest(_message.Message):
     __slots__ = ("image", "camera", "objects", "iterations", "return_trace", "request_id", "passes", "polish_iterations")
@@ -143,20 +153,24 @@ class RefinePosesRequest(_message.Message):
     def __init__(self, image: _Optional[_Union[Image, _Mapping]] = ..., camera: _Optional[_Union[CameraIntrinsics, _Mapping]] = ..., objects: _Optional[_Iterable[_Union[ObjectPose, _Mapping]]] = ..., iterations: _Optional[int] = ..., return_trace: _Optional[bool] = ..., request_id: _Optional[str] = ..., passes: _Optional[int] = ..., polish_iterations: _Optional[int] = ...) -> None: ...
 
 class RefinedObject(_message.Message):
-    __slots__ = ("object_id", "pose", "trace", "score", "passes_run", "polish_updates")
+    __slots__ = ("object_id", "pose", "trace", "score", "passes_run", "polish_updates", "initial_kept", "initial_better")
     OBJECT_ID_FIELD_NUMBER: _ClassVar[int]
     POSE_FIELD_NUMBER: _ClassVar[int]
     TRACE_FIELD_NUMBER: _ClassVar[int]
     SCORE_FIELD_NUMBER: _ClassVar[int]
     PASSES_RUN_FIELD_NUMBER: _ClassVar[int]
     POLISH_UPDATES_FIELD_NUMBER: _ClassVar[int]
+    INITIAL_KEPT_FIELD_NUMBER: _ClassVar[int]
+    INITIAL_BETTER_FIELD_NUMBER: _ClassVar[int]
     object_id: str
     pose: Pose
     trace: _containers.RepeatedCompositeFieldContainer[Pose]
     score: float
     passes_run: int
     polish_updates: int
-    def __init__(self, object_id: _Optional[str] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., trace: _Optional[_Iterable[_Union[Pose, _Mapping]]] = ..., score: _Optional[float] = ..., passes_run: _Optional[int] = ..., polish_updates: _Optional[int] = ...) -> None: ...
+    initial_kept: bool
+    initial_better: bool
+    def __init__(self, object_id: _Optional[str] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., trace: _Optional[_Iterable[_Union[Pose, _Mapping]]] = ..., score: _Optional[float] = ..., passes_run: _Optional[int] = ..., polish_updates: _Optional[int] = ..., initial_kept: _Optional[bool] = ..., initial_better: _Optional[bool] = ...) -> None: ...
 
 class RefinePosesResponse(_message.Message):
     __slots__ = ("results", "timings", "iterations_run", "request_id", "model")
@@ -203,18 +217,20 @@ class ListObjectsResponse(_message.Message):
     def __init__(self, objects: _Optional[_Iterable[_Union[ObjectDescription, _Mapping]]] = ...) -> None: ...
 
 class TrackStart(_message.Message):
-    __slots__ = ("object_id", "camera", "initial_pose", "iterations", "polish_iterations")
+    __slots__ = ("object_id", "camera", "initial_pose", "iterations", "polish_iterations", "never_worse")
     OBJECT_ID_FIELD_NUMBER: _ClassVar[int]
     CAMERA_FIELD_NUMBER: _ClassVar[int]
     INITIAL_POSE_FIELD_NUMBER: _ClassVar[int]
     ITERATIONS_FIELD_NUMBER: _ClassVar[int]
     POLISH_ITERATIONS_FIELD_NUMBER: _ClassVar[int]
+    NEVER_WORSE_FIELD_NUMBER: _ClassVar[int]
     object_id: str
     camera: CameraIntrinsics
     initial_pose: Pose
     iterations: int
     polish_iterations: int
-    def __init__(self, object_id: _Optional[str] = ..., camera: _Optional[_Union[CameraIntrinsics, _Mapping]] = ..., initial_pose: _Optional[_Union[Pose, _Mapping]] = ..., iterations: _Optional[int] = ..., polish_iterations: _Optional[int] = ...) -> None: ...
+    never_worse: bool
+    def __init__(self, object_id: _Optional[str] = ..., camera: _Optional[_Union[CameraIntrinsics, _Mapping]] = ..., initial_pose: _Optional[_Union[Pose, _Mapping]] = ..., iterations: _Optional[int] = ..., polish_iterations: _Optional[int] = ..., never_worse: _Optional[bool] = ...) -> None: ...
 
 class TrackFrame(_message.Message):
     __slots__ = ("image", "frame_id", "reset_pose")
@@ -235,27 +251,31 @@ class TrackPoseRequest(_message.Message):
     def __init__(self, start: _Optional[_Union[TrackStart, _Mapping]] = ..., frame: _Optional[_Union[TrackFrame, _Mapping]] = ...) -> None: ...
 
 class TrackPoseResponse(_message.Message):
-    __slots__ = ("frame_id", "pose", "score", "timings", "iterations_run", "polish_updates")
+    __slots__ = ("frame_id", "pose", "score", "timings", "iterations_run", "polish_updates", "lost", "initial_kept")
     FRAME_ID_FIELD_NUMBER: _ClassVar[int]
     POSE_FIELD_NUMBER: _ClassVar[int]
     SCORE_FIELD_NUMBER: _ClassVar[int]
     TIMINGS_FIELD_NUMBER: _ClassVar[int]
     ITERATIONS_RUN_FIELD_NUMBER: _ClassVar[int]
     POLISH_UPDATES_FIELD_NUMBER: _ClassVar[int]
+    LOST_FIELD_NUMBER: _ClassVar[int]
+    INITIAL_KEPT_FIELD_NUMBER: _ClassVar[int]
     frame_id: int
     pose: Pose
     score: float
     timings: StageTimings
     iterations_run: int
     polish_updates: int
-    def __init__(self, frame_id: _Optional[int] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., score: _Optional[float] = ..., timings: _Optional[_Union[StageTimings, _Mapping]] = ..., iterations_run: _Optional[int] = ..., polish_updates: _Optional[int] = ...) -> None: ...
+    lost: bool
+    initial_kept: bool
+    def __init__(self, frame_id: _Optional[int] = ..., pose: _Optional[_Union[Pose, _Mapping]] = ..., score: _Optional[float] = ..., timings: _Optional[_Union[StageTimings, _Mapping]] = ..., iterations_run: _Optional[int] = ..., polish_updates: _Optional[int] = ..., lost: _Optional[bool] = ..., initial_kept: _Optional[bool] = ...) -> None: ...
 
 class GetServerInfoRequest(_message.Message):
     __slots__ = ()
     def __init__(self) -> None: ...
 
 class ServerInfo(_message.Message):
-    __slots__ = ("model", "model_sha256", "input_size", "default_iterations", "max_iterations", "max_image_pixels", "max_objects_per_request", "version", "default_track_iterations", "default_passes", "max_passes", "default_polish_iterations", "max_polish_iterations", "max_streams", "pose_readout")
+    __slots__ = ("model", "model_sha256", "input_size", "default_iterations", "max_iterations", "max_image_pixels", "max_objects_per_request", "version", "default_track_iterations", "default_passes", "max_passes", "default_polish_iterations", "max_polish_iterations", "max_streams", "pose_readout", "score_kind", "never_worse", "track_lost_score")
     MODEL_FIELD_NUMBER: _ClassVar[int]
     MODEL_SHA256_FIELD_NUMBER: _ClassVar[int]
     INPUT_SIZE_FIELD_NUMBER: _ClassVar[int]
@@ -271,6 +291,9 @@ class ServerInfo(_message.Message):
     MAX_POLISH_ITERATIONS_FIELD_NUMBER: _ClassVar[int]
     MAX_STREAMS_FIELD_NUMBER: _ClassVar[int]
     POSE_READOUT_FIELD_NUMBER: _ClassVar[int]
+    SCORE_KIND_FIELD_NUMBER: _ClassVar[int]
+    NEVER_WORSE_FIELD_NUMBER: _ClassVar[int]
+    TRACK_LOST_SCORE_FIELD_NUMBER: _ClassVar[int]
     model: str
     model_sha256: str
     input_size: int
@@ -286,4 +309,7 @@ class ServerInfo(_message.Message):
     max_polish_iterations: int
     max_streams: int
     pose_readout: str
-    def __init__(self, model: _Optional[str] = ..., model_sha256: _Optional[str] = ..., input_size: _Optional[int] = ..., default_iterations: _Optional[int] = ..., max_iterations: _Optional[int] = ..., max_image_pixels: _Optional[int] = ..., max_objects_per_request: _Optional[int] = ..., version: _Optional[str] = ..., default_track_iterations: _Optional[int] = ..., default_passes: _Optional[int] = ..., max_passes: _Optional[int] = ..., default_polish_iterations: _Optional[int] = ..., max_polish_iterations: _Optional[int] = ..., max_streams: _Optional[int] = ..., pose_readout: _Optional[str] = ...) -> None: ...
+    score_kind: str
+    never_worse: bool
+    track_lost_score: float
+    def __init__(self, model: _Optional[str] = ..., model_sha256: _Optional[str] = ..., input_size: _Optional[int] = ..., default_iterations: _Optional[int] = ..., max_iterations: _Optional[int] = ..., max_image_pixels: _Optional[int] = ..., max_objects_per_request: _Optional[int] = ..., version: _Optional[str] = ..., default_track_iterations: _Optional[int] = ..., default_passes: _Optional[int] = ..., max_passes: _Optional[int] = ..., default_polish_iterations: _Optional[int] = ..., max_polish_iterations: _Optional[int] = ..., max_streams: _Optional[int] = ..., pose_readout: _Optional[str] = ..., score_kind: _Optional[str] = ..., never_worse: _Optional[bool] = ..., track_lost_score: _Optional[float] = ...) -> None: ...

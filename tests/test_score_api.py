@@ -1,0 +1,99 @@
+"""The score and the never-worse guard through the API: a real server, the shipped model and its
+calibration (docs/api.md, "Score" and "Never worse")."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gmflow.v1 import refiner_pb2 as pb
+from gmflow.v1 import refiner_pb2_grpc as pb_grpc
+from service.calibration import CALIBRATED_KIND
+from service.client import camera_message, image_message, pose_array, pose_message
+from service.config import ServerConfig
+from service.scenes import background
+from tests.support import ServerProcess, make_scenes, refine_request
+
+SERVER_WORKERS = 1
+TIMEOUT_S = 60.0
+MISSING_OBJECT_MAX_SCORE = 0.05
+
+
+@pytest.fixture(scope="module")
+def stub(server):
+    with server.channel() as channel:
+        yield pb_grpc.PoseRefinerStub(channel)
+
+
+@pytest.fixture(scope="module")
+def scenes(demo_catalog):
+    """Plain scenes, occluded ones and far-off starts: refinements that end better and worse."""
+    return (make_scenes(demo_catalog, 4, seed=300) + make_scenes(demo_catalog, 4, seed=310, occluded=True)
+            + make_scenes(demo_catalog, 6, seed=320, rot_sigma_deg=45.0))
+
+
+def test_server_info_says_what_the_score_means(stub):
+    info = stub.GetServerInfo(pb.GetServerInfoRequest(), timeout=TIMEOUT_S)
+    assert info.score_kind == CALIBRATED_KIND  # the shipped model folder has a calibration for its readout
+    assert info.never_worse is False  # --never-worse is off by default
+    assert info.track_lost_score == pytest.approx(ServerConfig().track_lost_score)
+
+
+def test_a_missing_object_scores_near_zero(stub, scenes):
+    """The image holds only background where the initial pose puts the object."""
+    for seed, scene in enumerate(scenes[:3]):
+        empty = np.clip(background(np.random.default_rng(seed)) + np.random.default_rng(seed).normal(
+            scale=3.0, size=scene.image.shape), 0, 255).astype(np.uint8)
+        response = stub.RefinePose(refine_request(scene, image=image_message(empty)), timeout=TIMEOUT_S)
+        assert response.score < MISSING_OBJECT_MAX_SCORE, response.score
+
+
+def test_never_worse_returns_the_initial_pose_exactly_when_it_says_so(stub, scenes):
+    kept = 0
+    for scene in scenes:
+        plain = stub.RefinePose(refine_request(scene), timeout=TIMEOUT_S)
+        guarded = stub.RefinePose(refine_request(scene, never_worse=True), timeout=TIMEOUT_S)
+        assert not plain.initial_kept
+        assert guarded.initial_better == plain.initial_better  # the same judgment, whether acted on or not
+        assert guarded.initial_kept == guarded.initial_better
+        if guarded.initial_kept:
+            kept += 1
+            np.testing.assert_allclose(pose_array(guarded.pose), scene.poses_init[0], atol=1e-9)
+            assert 0.0 <= guarded.score <= 1.0
+        else:
+            np.testing.assert_array_equal(pose_array(guarded.pose), pose_array(plain.pose))
+            assert guarded.score == plain.score
+        explicit_off = stub.RefinePose(refine_request(scene, never_worse=False), timeout=TIMEOUT_S)
+        np.testing.assert_array_equal(pose_array(explicit_off.pose), pose_array(plain.pose))
+    assert 0 < kept < len(scenes), f"the guard kept {kept} of {len(scenes)} initial poses"
+
+
+def test_never_worse_is_per_object_in_refine_poses(stub, scenes):
+    """The same object three times in one batch: guarded, unset (the server default: off), off."""
+    kept = [s for s in scenes if stub.RefinePose(refine_request(s, never_worse=True), timeout=TIMEOUT_S).initial_kept]
+    scene = kept[0]
+    pose = pose_message(scene.poses_init[0])
+    objects = [pb.ObjectPose(object_id=scene.object_ids[0], initial_pose=pose, never_worse=True),
+               pb.ObjectPose(object_id=scene.object_ids[0], initial_pose=pose),
+               pb.ObjectPose(object_id=scene.object_ids[0], initial_pose=pose, never_worse=False)]
+    response = stub.RefinePoses(pb.RefinePosesRequest(image=image_message(scene.image), camera=camera_message(scene.K),
+                                                      objects=objects), timeout=TIMEOUT_S)
+    assert [r.initial_kept for r in response.results] == [True, False, False]
+    assert all(r.initial_better for r in response.results)
+    np.testing.assert_allclose(pose_array(response.results[0].pose), scene.poses_init[0], atol=1e-9)
+    np.testing.assert_array_equal(pose_array(response.results[1].pose), pose_array(response.results[2].pose))
+
+
+def test_the_never_worse_flag_sets_the_default(shipped_model_dir, scenes):
+    with ServerProcess("--never-worse", "true", model=shipped_model_dir, workers=1) as proc, \
+            proc.channel() as channel:
+        stub = pb_grpc.PoseRefinerStub(channel)
+        assert stub.GetServerInfo(pb.GetServerInfoRequest(), timeout=TIMEOUT_S).never_worse
+        for scene in scenes:
+            unset = stub.RefinePose(refine_request(scene), timeout=TIMEOUT_S)
+            if unset.initial_better:
+                assert unset.initial_kept
+                off = stub.RefinePose(refine_request(scene, never_worse=False), timeout=TIMEOUT_S)
+                assert not off.initial_kept and off.initial_better
+                return
+    pytest.fail("no scene's initial pose was judged better")
