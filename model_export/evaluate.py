@@ -16,7 +16,11 @@ and reports, for the initial poses and for the refined poses at N = 1, 2, 4, 8:
   diameters, and the ADD-0.1d recall the same poses would reach with the true depth (each
   translation slid along its viewing ray to the ground truth's z). RGB-only refiners see
   depth only as the object's scale in the crop, so this is where they fail first;
-- the score's AUROC for separating correct (ADD < 0.1 d) from wrong refinements;
+- the score's AUROC for separating correct (ADD(-S) < 0.1 d) from wrong refinements, its
+  expected calibration error (ECE, 10 equal-width bins) and reliability table, overall, per
+  visibility bin and per appearance class (``reliability.png``: the diagram), at the default N;
+- with ``--never-worse``, the service's guard on the default N's pose, and the share of initial
+  poses it kept (the ``worse than initial`` rows then show what it leaves);
 - the time per refinement.
 
 The refiners:
@@ -72,12 +76,15 @@ def main(argv: list[str] | None = None) -> None:
                         help="classical polish iterations after the last pass (gmflow/onnx; needs full images)")
     parser.add_argument("--pose-readout", choices=READOUTS, default=None,
                         help="which pose each step reports (gmflow/onnx; default: the model manifest's pose_readout)")
+    parser.add_argument("--never-worse", action="store_true",
+                        help="the service's never-worse guard on the default N's pose (gmflow/onnx): the initial pose "
+                             "where it is judged better; the report adds the share kept")
     args = parser.parse_args(argv)
     cfg = EvalConfig(data=args.data, model=args.model, method=args.method, backend=args.backend,
                      checkpoint=args.checkpoint, iterations=tuple(int(x) for x in args.iterations.split(",")),
                      default_iterations=args.default_iterations, batch_size=args.batch_size, limit=args.limit,
                      threads=args.threads, out=args.out, name=args.name, meshes=args.meshes, passes=args.passes,
-                     polish=args.polish, pose_readout=args.pose_readout or "")
+                     polish=args.polish, pose_readout=args.pose_readout or "", never_worse=args.never_worse)
     report = evaluate(cfg, command="python -m model_export.evaluate " + " ".join(argv if argv is not None else sys.argv[1:]))
     print(markdown(report))
     print(f"wrote {report['out']}")

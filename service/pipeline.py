@@ -91,7 +91,7 @@ class StageTimes:
             self.ms[name] += 1e3 * (time.perf_counter() - t0)
 
 
-STAGES = ("queue", "decode", "crop", "render", "encode", "step", "project", "align", "score", "polish")
+STAGES = ("queue", "decode", "crop", "render", "encode", "step", "project", "align", "contour", "score", "polish")
 
 
 @dataclass

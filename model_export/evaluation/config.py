@@ -26,6 +26,7 @@ class EvalConfig:
     passes: int = 1  # gmflow/onnx: render-and-refine passes of default_iterations steps each
     polish: int = 0  # gmflow/onnx: classical polish iterations after the last pass
     pose_readout: str = ""  # gmflow/onnx: service.readout.READOUTS; empty = the model manifest's
+    never_worse: bool = False  # gmflow/onnx: the service's never-worse guard on the default column's pose
 
     @property
     def full_image_passes(self) -> bool:

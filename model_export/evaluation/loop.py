@@ -39,6 +39,8 @@ class SampleErrors:
     add_true_depth: np.ndarray | None = None  # (S, 1 + N_max) metres: ADD(-S) of with_true_depth(pose, gt)
     flagged_symmetric: np.ndarray | None = None  # (S,) bool: the set's own "symmetric" key; None = it has none
     appearance: np.ndarray | None = None  # (S,) int: index into APPEARANCE_CLASSES; None = the set has none
+    score_kind: str = ""  # what ``score`` means (service.calibration); "" = the refiner gives none
+    initial_kept: np.ndarray | None = None  # (S,) bool: the never-worse guard returned the initial pose (when on)
 
 
 def with_true_depth(pose: np.ndarray, pose_gt: np.ndarray) -> np.ndarray:
@@ -66,6 +68,7 @@ def run(cfg: EvalConfig, progress: bool = True) -> SampleErrors:
     scores = np.zeros(n)
     final = np.zeros((n, 4, 4))
     symmetric = np.zeros(n, dtype=bool)
+    kept = np.zeros(n, dtype=bool)
     # sets that flag symmetric samples themselves (their objects are not in a catalog) get ADD-S there
     flagged = data["symmetric"].astype(bool) if "symmetric" in data else None
     seconds = 0.0
@@ -84,6 +87,15 @@ def run(cfg: EvalConfig, progress: bool = True) -> SampleErrors:
         idx = np.arange(start, min(start + cfg.batch_size, n))
         batch = {k: v[idx] for k, v in data.items() if k in EVAL_KEYS}
         batch["index"] = idx
+        sample_symmetries = {}
+        for i in idx:
+            object_id = int(data["shape_seed"][i])
+            if objects is not None:
+                sample_symmetries[i] = objects.symmetries(object_id)
+            else:
+                sample_symmetries[i] = shard_symmetries(data["symmetries"][i]) if "symmetries" in data else [np.eye(4)]
+            symmetric[i] = len(sample_symmetries[i]) > 1 or (flagged is not None and flagged[i])
+        batch["symmetric"] = symmetric[idx]  # the score's too: those poses count as correct by ADD-S
         t0 = time.perf_counter()
         poses, batch_scores = refiner.refine(batch, n_max)
         seconds += time.perf_counter() - t0
@@ -93,11 +105,7 @@ def run(cfg: EvalConfig, progress: bool = True) -> SampleErrors:
             pts = batch["points"][j].astype(np.float64)
             K = batch["K"][j].astype(np.float64)
             object_id = int(data["shape_seed"][i])
-            if objects is not None:
-                syms = objects.symmetries(object_id)
-            else:
-                syms = shard_symmetries(data["symmetries"][i]) if "symmetries" in data else [np.eye(4)]
-            symmetric[i] = len(syms) > 1 or (flagged is not None and flagged[i])
+            syms = sample_symmetries[i]
             trail = [batch["pose_init"][j].astype(np.float64)] + [p[j] for p in poses]
             for k, pose in enumerate(trail):
                 add[i, k] = metrics.add_or_adds(pose, gt, pts, symmetric[i])
@@ -105,6 +113,7 @@ def run(cfg: EvalConfig, progress: bool = True) -> SampleErrors:
                 trans[i, k] = pose[:3, 3] - gt[:3, 3]
                 add_true_depth[i, k] = metrics.add_or_adds(with_true_depth(pose, gt), gt, pts, symmetric[i])
             final[i] = trail[default_index]
+            kept[i] = np.array_equal(trail[default_index], trail[0])  # the guard returns the initial pose itself
             ends = [trail[0], trail[default_index]]
             for c, pose in enumerate(ends):
                 mssd[i, c] = metrics.mssd(pose, gt, pts, syms)
@@ -118,4 +127,6 @@ def run(cfg: EvalConfig, progress: bool = True) -> SampleErrors:
     return SampleErrors(add, rot, mssd, mspd, scores, data["diameter"].astype(np.float64),
                         data["visib_fract"].astype(np.float64), data["shape_seed"], seconds / max(n, 1), final,
                         vsd, symmetric, vsd_note, trans, add_true_depth, flagged,
-                        data["appearance_class"].astype(int) if "appearance_class" in data else None)
+                        data["appearance_class"].astype(int) if "appearance_class" in data else None,
+                        # what the scores mean: the service's loops and the PyTorch model say; others give none
+                        getattr(refiner, "score_kind", ""), kept if cfg.never_worse else None)

@@ -67,14 +67,14 @@ class BenchmarkObjects:
         self.objects = objects
         self._models: dict[str, SimpleNamespace] = {}
 
-    def register(self, object_id: int, points: np.ndarray, diameter: float) -> str:
+    def register(self, object_id: int, points: np.ndarray, diameter: float, symmetric: bool = False) -> str:
         key = str(object_id)
         if key not in self._models:
             mesh = self.objects.mesh(object_id)
             lo, hi = mesh.bounds
             corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
             self._models[key] = SimpleNamespace(mesh=mesh, points=points, bbox_corners=corners,
-                                                info=SimpleNamespace(diameter=float(diameter)))
+                                                info=SimpleNamespace(diameter=float(diameter), symmetric=symmetric))
         return key
 
     def get(self, object_id: str) -> SimpleNamespace:

@@ -13,6 +13,7 @@ from model_export.classical import ShardClassicalRefiner
 from model_export.evaluation.config import EvalConfig
 from model_export.evaluation.objects import BenchmarkObjects, CatalogObjects, GeneratedObjects, ProceduralObjects
 from model_export.evaluation.shards import ShardArrays
+from service.calibration import CONSISTENCY_KIND
 from service.model import OnnxRefinerModel
 from service.pipeline import RefinementLoop, RefinementPipeline, RefineTarget, object_score, prepare_rendered
 from service.rendering import RendererPool
@@ -24,27 +25,44 @@ class BatchRefiner(Protocol):
 
 
 class OnnxGMFlow:
-    """The service's ONNX loop on benchmark crops."""
+    """The service's ONNX loop on benchmark crops.  The scores (and, with ``never_worse``, the
+    service's guard) are those of a request for ``score_iterations`` steps, the report's default
+    N: where more steps are reported, the loop runs once for the scored N and once for the rest."""
 
-    def __init__(self, model_dir: str, threads: int, pose_readout: str = "") -> None:
+    def __init__(self, model_dir: str, threads: int, pose_readout: str = "", score_iterations: int = 4,
+                 never_worse: bool = False) -> None:
         self.model = OnnxRefinerModel(model_dir, intra_op_threads=threads)
         # Crops and renders come with the benchmark: the network's loop is all that runs on them.
         self.pipeline: RefinementLoop | RefinementPipeline = RefinementLoop(self.model, pose_readout or None)
+        self.score_iterations = score_iterations
+        self.never_worse = never_worse
+
+    @property
+    def score_kind(self) -> str:
+        return self.pipeline.score_kind
 
     def object_id(self, batch: dict[str, np.ndarray], i: int) -> str:
         return str(int(batch["shape_seed"][i]))
 
     def prepared(self, batch: dict[str, np.ndarray]) -> list:
         """The batch's stored crops and renders as the pipeline's per-request objects."""
-        return [prepare_rendered(RefineTarget(self.object_id(batch, i), batch["pose_init"][i].astype(np.float64)),
+        symmetric = batch.get("symmetric", np.zeros(len(batch["diameter"]), bool))
+        return [prepare_rendered(RefineTarget(self.object_id(batch, i), batch["pose_init"][i].astype(np.float64),
+                                              self.never_worse, bool(symmetric[i])),
                                  batch["K_crop"][i].astype(np.float64), batch["target"][i], batch["source"][i],
                                  batch["source_depth"][i])
                 for i in range(len(batch["diameter"]))]
 
     def refine(self, batch: dict[str, np.ndarray], iterations: int) -> tuple[list[np.ndarray], np.ndarray]:
-        results, _, _ = self.pipeline.iterate(self.prepared(batch), iterations, return_trace=True)
-        poses = [np.stack([r.trace[k] for r in results]) for k in range(iterations)]
-        return poses, np.array([r.score for r in results])
+        prepared = self.prepared(batch)
+        scored_n = min(self.score_iterations, iterations)
+        scored, _, _ = self.pipeline.iterate(prepared, scored_n, return_trace=True)
+        poses = [np.stack([r.trace[k] for r in scored]) for k in range(scored_n)]
+        poses[-1] = np.stack([r.pose for r in scored])  # the returned pose: the guard's, where it kept the start
+        if iterations > scored_n:
+            more, _, _ = self.pipeline.iterate(prepared, iterations, return_trace=True)
+            poses += [np.stack([r.trace[k] for r in more]) for k in range(scored_n, iterations)]
+        return poses, np.array([r.score for r in scored])
 
 
 class OnnxGMFlowPasses(OnnxGMFlow):
@@ -55,8 +73,8 @@ class OnnxGMFlowPasses(OnnxGMFlow):
 
     def __init__(self, model_dir: str, threads: int, steps: int,
                  objects: "ProceduralObjects | GeneratedObjects | CatalogObjects", polish: int = 0,
-                 pose_readout: str = "") -> None:
-        super().__init__(model_dir, threads, pose_readout)
+                 pose_readout: str = "", never_worse: bool = False) -> None:
+        super().__init__(model_dir, threads, pose_readout, steps, never_worse)
         self.steps = steps
         self.polish_iterations = polish
         # passes after the first crop and render from the full image, as the service does
@@ -70,7 +88,8 @@ class OnnxGMFlowPasses(OnnxGMFlow):
         self.images.attach(data)
 
     def object_id(self, batch: dict[str, np.ndarray], i: int) -> str:
-        return self.catalog.register(int(batch["shape_seed"][i]), batch["points"][i], batch["diameter"][i])
+        symmetric = bool(batch["symmetric"][i]) if "symmetric" in batch else False
+        return self.catalog.register(int(batch["shape_seed"][i]), batch["points"][i], batch["diameter"][i], symmetric)
 
     def refine(self, batch: dict[str, np.ndarray], iterations: int) -> tuple[list[np.ndarray], np.ndarray]:
         """``iterations`` = the columns after the initial pose: the passes, then the polish."""
@@ -95,7 +114,9 @@ class OnnxGMFlowPasses(OnnxGMFlow):
 
 
 class TorchGMFlow:
-    """The PyTorch model of a checkpoint (float32, eval mode); scores as the service computes them."""
+    """The PyTorch model of a checkpoint (float32, eval mode); the former score as the service computed it."""
+
+    score_kind = CONSISTENCY_KIND
 
     def __init__(self, checkpoint: str, threads: int) -> None:
         import torch  # noqa: PLC0415
@@ -125,6 +146,8 @@ class TorchGMFlow:
 
 
 class InitialPoses:
+    score_kind = ""
+
     def refine(self, batch: dict[str, np.ndarray], iterations: int) -> tuple[list[np.ndarray], np.ndarray]:
         pose = batch["pose_init"].astype(np.float64)
         return [pose] * iterations, np.zeros(len(pose))
@@ -136,6 +159,8 @@ def make_refiner(cfg: EvalConfig,
         raise ValueError("--passes and --polish apply to --method gmflow --backend onnx (the service's loop) only")
     if cfg.pose_readout and (cfg.method != "gmflow" or cfg.backend != "onnx"):
         raise ValueError("--pose-readout applies to --method gmflow --backend onnx (the service's loop) only")
+    if cfg.never_worse and (cfg.method != "gmflow" or cfg.backend != "onnx"):
+        raise ValueError("--never-worse applies to --method gmflow --backend onnx (the service's loop) only")
     if cfg.method == "init":
         return InitialPoses()
     if cfg.method == "classical":
@@ -144,9 +169,10 @@ def make_refiner(cfg: EvalConfig,
         if objects is None:
             raise ValueError("--passes and --polish render the objects again: a BOP set needs --meshes "
                              "(its models folder)")
-        return OnnxGMFlowPasses(cfg.model, cfg.threads, cfg.default_iterations, objects, cfg.polish, cfg.pose_readout)
+        return OnnxGMFlowPasses(cfg.model, cfg.threads, cfg.default_iterations, objects, cfg.polish, cfg.pose_readout,
+                                cfg.never_worse)
     if cfg.backend == "onnx":
-        return OnnxGMFlow(cfg.model, cfg.threads, cfg.pose_readout)
+        return OnnxGMFlow(cfg.model, cfg.threads, cfg.pose_readout, cfg.default_iterations, cfg.never_worse)
     if cfg.backend == "torch":
         return TorchGMFlow(cfg.checkpoint or str(Path(cfg.model) / "checkpoint.pt"), cfg.threads)
     raise ValueError(f"unknown backend {cfg.backend!r}")

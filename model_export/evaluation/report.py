@@ -1,5 +1,6 @@
 """The evaluation summary from per-sample errors: ADD recall by visibility bin, per object, the
-error budget, BOP AR, the score's AUROC; its markdown, the BOP results CSV and the report folder."""
+error budget, BOP AR, the score's AUROC, ECE and reliability (overall, per visibility bin and per
+appearance class); its markdown, the reliability diagram, the BOP results CSV and the report folder."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import rankdata
 
+from model_export.evaluation.calibration import calibration_markdown, calibration_summary, plot_reliability
 from model_export.evaluation.config import EvalConfig, pose_readout_of
 from model_export.evaluation.loop import SampleErrors, run
 from model_export.textures import APPEARANCE_CLASSES  # what a shard's int8 "appearance_class" indexes
@@ -105,6 +107,13 @@ def summarize(err: SampleErrors, cfg: EvalConfig) -> dict:
         "bop_note": "AR = mean(AR_VSD, AR_MSSD, AR_MSPD)" if err.vsd is not None else (err.vsd_note or "no VSD"),
         "symmetric_samples": int(err.symmetric.sum()) if err.symmetric is not None else 0,
         "score_auroc_add01": None if cfg.method != "gmflow" else round(auroc(err.score, correct), 4),
+        "score_kind": err.score_kind,
+        "default_column": cfg.default_column,
+        # AUROC, ECE (10 equal-width bins) and the reliability rows of the score against ADD(-S) < 0.1 d
+        "score_calibration": calibration_summary(err.score, correct, groups, auroc) if cfg.method == "gmflow" else None,
+        **({} if err.initial_kept is None else {"initial_kept_pct": {
+            name: round(100 * float(err.initial_kept[sel].mean()), 2) if sel.any() else float("nan")
+            for name, sel in groups.items()}}),
         "seconds_per_refinement": round(err.seconds, 5),
         "seconds_note": f"wall time of the refiner per sample at batch {cfg.batch_size}, {cfg.threads} threads, "
                         + (f"{cfg.passes} passes of N={cfg.default_iterations}"
@@ -154,6 +163,10 @@ def markdown(report: dict) -> str:
     for group, row in report.get("worse_than_initial_pct", {}).items():
         lines.append(f"| worse than initial ({add} > +{margin} d, %) {group} | "
                      + " | ".join(str(row.get(c, "")) for c in cols) + " |")
+    default = report.get("default_column", "")
+    for group, share in report.get("initial_kept_pct", {}).items():
+        lines.append(f"| initial pose kept (never worse, %) {group} | "
+                     + " | ".join(str(share) if c == default else "" for c in cols) + " |")
     budget = report.get("error_budget") or {}
     if budget:
         trans = budget["median_translation_error_over_diameter"]
@@ -169,6 +182,8 @@ def markdown(report: dict) -> str:
               f"scored with ADD-S): {bop}",
         f"Score AUROC (correct = ADD < 0.1 d at the default N): {report['score_auroc_add01']}",
         f"Time: {1e3 * report['seconds_per_refinement']:.1f} ms per refinement ({report['seconds_note']})", ""]
+    if report.get("score_calibration"):
+        lines += calibration_markdown(report["score_calibration"], report.get("score_kind") or "score")
     return "\n".join(lines)
 
 
@@ -193,12 +208,18 @@ def evaluate(cfg: EvalConfig, progress: bool = True, command: str = "") -> dict:
     suffix += f"-passes{cfg.passes}" if cfg.passes > 1 else ""
     suffix += f"-polish{cfg.polish}" if cfg.polish else ""
     suffix += f"-{cfg.pose_readout.replace('_', '-')}" if cfg.pose_readout else ""
+    suffix += "-never-worse" if cfg.never_worse else ""
     out = Path(cfg.out or Path(cfg.model) / f"eval-{Path(cfg.data).name}{suffix}")
     out.mkdir(parents=True, exist_ok=True)
     (out / "report.json").write_text(json.dumps(report, indent=1))
     (out / "report.md").write_text(markdown(report))
     write_bop_csv(out / "bop_results.csv", err)
+    if report.get("score_calibration"):
+        plot_reliability(report["score_calibration"], out / "reliability.png",
+                         f"{report['name']} on {Path(cfg.data).name}, score {err.score_kind}, {cfg.default_column}")
     extra = {} if err.vsd is None else {"vsd": err.vsd}
+    if err.initial_kept is not None:
+        extra["initial_kept"] = err.initial_kept
     np.savez_compressed(out / "errors.npz", add=err.add, rot_deg=err.rot_deg, score=err.score,
                         diameter=err.diameter, visib=err.visib, object_id=err.object_id,
                         translation_err=err.translation_err, add_true_depth=err.add_true_depth, **extra)
