@@ -112,6 +112,28 @@ def perturbed(pose: np.ndarray, x: np.ndarray, K: np.ndarray) -> np.ndarray:
     return geo.make_pose(rotation @ pose[:3, :3], [u / K[0, 0] * z, v / K[1, 1] * z, z])
 
 
+def projection_derivatives(points: np.ndarray, pose: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(M, 6) d u / d x and d v / d x at x = 0 of the crop positions of ``points`` ((M, 3) object
+    frame) at ``pose``, ``x`` being :func:`perturbed`'s parameters."""
+    t = pose[:3, 3]
+    arm = points @ pose[:3, :3].T  # (M, 3) the point relative to the object's origin, camera frame
+    x, y, z = (arm + t).T  # camera frame
+    fx, fy = K[0, 0], K[1, 1]
+    inv_z = 1.0 / z
+    # d u / d cam = fx (1/z, 0, -x/z^2), d v / d cam = fy (0, 1/z, -y/z^2); a rotation w moves
+    # cam by w x arm, so d u / d w = arm x (d u / d cam); a shift of the origin's image by one px
+    # moves cam by (t_z / f) along x or y; log depth scales t
+    au, av = fx * inv_z, fy * inv_z
+    bu, bv = -au * x * inv_z, -av * y * inv_z
+    du = np.empty((len(z), 6))
+    dv = np.empty((len(z), 6))
+    du[:, 0], du[:, 1], du[:, 2] = arm[:, 1] * bu, arm[:, 2] * au - arm[:, 0] * bu, -arm[:, 1] * au
+    dv[:, 0], dv[:, 1], dv[:, 2] = arm[:, 1] * bv - arm[:, 2] * av, -arm[:, 0] * bv, arm[:, 0] * av
+    du[:, 3], du[:, 4], du[:, 5] = au * t[2] / fx, 0.0, au * t[0] + bu * t[2]
+    dv[:, 3], dv[:, 4], dv[:, 5] = 0.0, av * t[2] / fy, av * t[1] + bv * t[2]
+    return du, dv
+
+
 class PhotometricAlignment:
     """One object's alignment problem: its usable pixels and the target's colours and gradients.
     Per pose the cost is one remap and a few array passes over the M pixels: the solver is
@@ -154,23 +176,7 @@ class PhotometricAlignment:
 
     def pixel_derivatives(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(M, 6) d u / d x and d v / d x of every pixel's crop position at x = 0."""
-        t = pose[:3, 3]
-        arm = self.px.points @ pose[:3, :3].T  # (M, 3) the point relative to the object's origin, camera frame
-        x, y, z = (arm + t).T  # camera frame
-        fx, fy = self.K[0, 0], self.K[1, 1]
-        inv_z = 1.0 / z
-        # d u / d cam = fx (1/z, 0, -x/z^2), d v / d cam = fy (0, 1/z, -y/z^2); a rotation w moves
-        # cam by w x arm, so d u / d w = arm x (d u / d cam); a shift of the origin's image by one px
-        # moves cam by (t_z / f) along x or y; log depth scales t
-        au, av = fx * inv_z, fy * inv_z
-        bu, bv = -au * x * inv_z, -av * y * inv_z
-        du = np.empty((len(z), 6))
-        dv = np.empty((len(z), 6))
-        du[:, 0], du[:, 1], du[:, 2] = arm[:, 1] * bu, arm[:, 2] * au - arm[:, 0] * bu, -arm[:, 1] * au
-        dv[:, 0], dv[:, 1], dv[:, 2] = arm[:, 1] * bv - arm[:, 2] * av, -arm[:, 0] * bv, arm[:, 0] * av
-        du[:, 3], du[:, 4], du[:, 5] = au * t[2] / fx, 0.0, au * t[0] + bu * t[2]
-        dv[:, 3], dv[:, 4], dv[:, 5] = 0.0, av * t[2] / fy, av * t[1] + bv * t[2]
-        return du, dv
+        return projection_derivatives(self.px.points, pose, self.K)
 
     def normal_equations(self, pose: np.ndarray, cache, residual: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(J^T J (6, 6), J^T r (6,)) of the residual's Jacobian J (3M x 6, d residual / d x at

@@ -14,6 +14,7 @@ import threading
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, Callable
 
 import numpy as np
 
@@ -77,6 +78,8 @@ class ObjectCatalog:
             raise ModelError(f"{info_path}: expected an object keyed by object id")
         self._infos = {str(k): self._parse_info(str(k), v, info_path) for k, v in raw.items()}
         self._cache: OrderedDict[str, ObjectModel] = OrderedDict()
+        # what callers compute once per loaded object (its contour templates, say), evicted with it
+        self._derived: dict[str, dict[str, Any]] = {}
         self._cache_bytes = 0
         self._lock = threading.Lock()
         self._load_locks: dict[str, threading.Lock] = {k: threading.Lock() for k in self._infos}
@@ -169,10 +172,36 @@ class ObjectCatalog:
             with self._lock:
                 self._cache[object_id] = model
                 self._cache_bytes += model.nbytes
-                while self._cache_bytes > self.max_cache_bytes and len(self._cache) > 1:
-                    _, evicted = self._cache.popitem(last=False)
-                    self._cache_bytes -= evicted.nbytes
+                self._evict()
         return model
+
+    def derived(self, object_id: str, name: str, build: Callable[[ObjectModel], Any]) -> Any:
+        """``build(model)`` for the object, computed once while its mesh stays cached (the contour
+        templates of ``service.contour_templates``, say): its ``nbytes`` count against the cache
+        bound, and it is dropped with the mesh.  Thread-safe; one builder per object."""
+        model = self.get(object_id)
+        with self._lock:
+            value = self._derived.get(object_id, {}).get(name)
+        if value is not None:
+            return value
+        with self._load_locks[object_id]:
+            with self._lock:
+                value = self._derived.get(object_id, {}).get(name)
+            if value is not None:
+                return value
+            value = build(model)
+            with self._lock:
+                if object_id in self._cache:  # (evicted while building: hand it out, keep nothing)
+                    self._derived.setdefault(object_id, {})[name] = value
+                    self._cache_bytes += int(value.nbytes)
+                    self._evict()
+        return value
+
+    def _evict(self) -> None:
+        """Drop least recently used objects (and what was derived from them) beyond the bound (lock held)."""
+        while self._cache_bytes > self.max_cache_bytes and len(self._cache) > 1:
+            object_id, evicted = self._cache.popitem(last=False)
+            self._cache_bytes -= evicted.nbytes + sum(int(v.nbytes) for v in self._derived.pop(object_id, {}).values())
 
     @property
     def cached_bytes(self) -> int:

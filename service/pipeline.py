@@ -27,6 +27,7 @@ from service import geometry as geo
 from service.calibration import Scorer, make_scorer
 from service.catalog import ObjectCatalog
 from service.classical import ClassicalConfig, ClassicalRefiner, RigidObject, polish_config
+from service.contour_templates import ContourTemplates, mesh_templates, renderer_depth
 from service.errors import InvalidArgument
 from service.model import OnnxRefinerModel
 from service.readout import cells_to_fit, confirmed_cells, make_readout
@@ -106,11 +107,13 @@ class PreparedObject:
     points_obj: np.ndarray  # (S, S, 3) object-frame points of the render
     mask: np.ndarray  # (S, S) bool
     projector: geo.CoarseFlowProjector  # pose -> coarse pose-induced flow of this render
+    contour_templates: ContourTemplates | None = None  # the object's outline by view (readouts that need it)
 
 
 def prepare_rendered(target: RefineTarget, K_crop: np.ndarray, target_crop: np.ndarray, render_rgb: np.ndarray,
                      render_depth: np.ndarray, field_prefix: str = "initial_pose",
-                     flow_stride: int = geo.FLOW_STRIDE) -> PreparedObject:
+                     flow_stride: int = geo.FLOW_STRIDE,
+                     contour_templates: ContourTemplates | None = None) -> PreparedObject:
     """The per-request geometry from a crop and its render at the initial pose (depth in metres,
     0 off the object): the encoder's geometry input and the object-frame points that the
     pose-to-flow projection moves each iteration."""
@@ -121,7 +124,7 @@ def prepare_rendered(target: RefineTarget, K_crop: np.ndarray, target_crop: np.n
     geometry = geo.source_geometry(render_depth, K_crop, float(pose0[2, 3]))
     points = geo.backproject_depth(render_depth, K_crop, pose0)
     projector = geo.CoarseFlowProjector(points, mask, K_crop, flow_stride)
-    return PreparedObject(target, K_crop, target_crop, render_rgb, geometry, points, mask, projector)
+    return PreparedObject(target, K_crop, target_crop, render_rgb, geometry, points, mask, projector, contour_templates)
 
 
 class RefinementLoop:
@@ -203,6 +206,12 @@ class RefinementLoop:
                         reported[i] = self.readout.align(p, reported[i], confirmed[i])
                         if return_trace:
                             traces[i][-1] = reported[i].copy()
+            if self.readout.contours(k + 1) and (return_trace or k == iterations - 1):
+                with times.stage("contour"):
+                    for i, p in enumerate(prepared):
+                        reported[i] = self.readout.contour(p, reported[i], confirmed[i])
+                        if return_trace:
+                            traces[i][-1] = reported[i].copy()
         with times.stage("score"):
             results = [self._scored(p, reported[i], poses[i], before_last[i], flow_inter[i], confirmed[i],
                                     pose_flows[i], traces[i]) if iterations else
@@ -274,9 +283,18 @@ class RefinementPipeline:
         with times.stage("render"):
             rendered = self.renderers.get().render([SceneItem(target.object_id, obj.mesh, pose0)], crop.K_crop,
                                                    self.size, self.size, lighting=FIXED_LIGHTING)
+        with times.stage("contour"):  # (built once per mesh, then cached with it)
+            templates = self.contour_templates(target.object_id) if self.loop.readout.needs_contour_templates else None
         with times.stage("project"):
             return prepare_rendered(target, crop.K_crop, target_crop, rendered.rgb, rendered.depth, field_prefix,
-                                    self.model.spec.flow_stride)
+                                    self.model.spec.flow_stride, templates)
+
+    def contour_templates(self, object_id: str) -> ContourTemplates:
+        """The object's contour templates (service.contour_templates), built on first use with this
+        thread's renderer and kept with its mesh in the catalog, whose bound counts their bytes."""
+        renderer = self.renderers.get()
+        return self.catalog.derived(object_id, "contour_templates",
+                                    lambda obj: mesh_templates(obj.mesh, renderer_depth(renderer, object_id, obj.mesh)))
 
     def refine(
         self,

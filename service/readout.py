@@ -21,7 +21,9 @@ correlation; where too few cells pass (a textureless object, say) it fits every 
 same confirmation scores every result, whatever the readout (``service.pipeline.object_score``).
 ``flow_pnp_visible_aligned`` then aligns that fit photometrically to the image on the same
 cells (``service.alignment``): the flow reads the object's scale to about a pixel, the image
-itself more finely.
+itself more finely.  ``flow_pnp_visible_aligned_contour`` adds the object's silhouette
+(``service.contour_stage``): a region-based contour alignment in one optimisation with the
+photometric one, which needs no texture.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ import numpy as np
 
 from service import geometry as geo
 from service.alignment import align_pose
+from service.contour_stage import ContourStage
 
 if TYPE_CHECKING:
     from service.pipeline import PreparedObject
@@ -141,13 +144,16 @@ class Readout:
 
     The pipeline calls :meth:`read` for every object after every step it reports (each step
     with a trace, else the last), then, where :meth:`aligns` says so, :meth:`align` on every
-    object of the batch (timed as its own stage).  The head's pose drives the loop whatever
-    the readout.  A new readout is one subclass registered with :func:`register` (here, above
-    READOUTS, or in a module this one imports).
+    object of the batch (timed as its own stage), then, where :meth:`contours` says so,
+    :meth:`contour` (the "contour" stage; its objects carry their contour templates where
+    ``needs_contour_templates``).  The head's pose drives the loop whatever the readout.  A new
+    readout is one subclass registered with :func:`register` (here, above READOUTS, or in a
+    module this one imports).
     """
 
     name: ClassVar[str]
     reports_head_pose: ClassVar[bool] = False  # True: the reported pose is the head's (its flow is known)
+    needs_contour_templates: ClassVar[bool] = False  # True: prepare objects with their contour templates
 
     def read(self, p: PreparedObject, flow_inter: np.ndarray, head_pose: np.ndarray, step: int,
              last: bool) -> Reading:
@@ -161,6 +167,14 @@ class Readout:
 
     def align(self, p: PreparedObject, pose: np.ndarray, confirmed: np.ndarray | None) -> np.ndarray:
         """``pose`` refined against the image (only called where :meth:`aligns`)."""
+        return pose
+
+    def contours(self, step: int) -> bool:
+        """Whether :meth:`contour` refines step ``step``'s (aligned) readings."""
+        return False
+
+    def contour(self, p: PreparedObject, pose: np.ndarray, confirmed: np.ndarray | None) -> np.ndarray:
+        """``pose`` refined against the object's silhouette (only called where :meth:`contours`)."""
         return pose
 
 
@@ -228,6 +242,24 @@ class AlignedVisibleFlowPnPReadout(VisibleFlowPnPReadout):
 
     def align(self, p, pose, confirmed):
         return align_pose(p.projector, p.mask, p.render_rgb, p.target_crop, p.K_crop, pose, cells_to_fit(confirmed))
+
+
+@register
+class ContourAlignedVisibleFlowPnPReadout(AlignedVisibleFlowPnPReadout):
+    """:class:`AlignedVisibleFlowPnPReadout`, then the contour stage (service.contour_stage) on the
+    object's silhouette; an object without contour templates keeps the aligned pose."""
+
+    name = "flow_pnp_visible_aligned_contour"
+    needs_contour_templates = True
+    stage = ContourStage()
+
+    def contours(self, step):
+        return self.aligns(step)
+
+    def contour(self, p, pose, confirmed):
+        if p.contour_templates is None:
+            return pose
+        return self.stage.refine(p, p.contour_templates, pose, pose, confirmed)
 
 
 READOUTS = tuple(_REGISTERED)  # every readout's name, in registration order

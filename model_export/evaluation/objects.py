@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from functools import lru_cache
 from types import SimpleNamespace
+from typing import Any, Callable
 
 import numpy as np
 
@@ -73,12 +74,19 @@ class BenchmarkObjects:
             mesh = self.objects.mesh(object_id)
             lo, hi = mesh.bounds
             corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-            self._models[key] = SimpleNamespace(mesh=mesh, points=points, bbox_corners=corners,
+            self._models[key] = SimpleNamespace(mesh=mesh, points=points, bbox_corners=corners, derived={},
                                                 info=SimpleNamespace(diameter=float(diameter), symmetric=symmetric))
         return key
 
     def get(self, object_id: str) -> SimpleNamespace:
         return self._models[object_id]
+
+    def derived(self, object_id: str, name: str, build: Callable[[SimpleNamespace], Any]) -> Any:
+        """``build(model)`` once per object, as ``ObjectCatalog.derived`` (unbounded: a benchmark's objects)."""
+        model = self._models[object_id]
+        if name not in model.derived:
+            model.derived[name] = build(model)
+        return model.derived[name]
 
 
 class VsdScorer:

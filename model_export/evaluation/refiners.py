@@ -13,6 +13,7 @@ from model_export.classical import ShardClassicalRefiner
 from model_export.evaluation.config import EvalConfig
 from model_export.evaluation.objects import BenchmarkObjects, CatalogObjects, GeneratedObjects, ProceduralObjects
 from model_export.evaluation.shards import ShardArrays
+from model_export.evaluation.templates import BenchmarkTemplates
 from service.calibration import CONSISTENCY_KIND
 from service.model import OnnxRefinerModel
 from service.pipeline import RefinementLoop, RefinementPipeline, RefineTarget, object_score, prepare_rendered
@@ -30,10 +31,17 @@ class OnnxGMFlow:
     N: where more steps are reported, the loop runs once for the scored N and once for the rest."""
 
     def __init__(self, model_dir: str, threads: int, pose_readout: str = "", score_iterations: int = 4,
-                 never_worse: bool = False) -> None:
+                 never_worse: bool = False,
+                 objects: "ProceduralObjects | GeneratedObjects | CatalogObjects | None" = None) -> None:
         self.model = OnnxRefinerModel(model_dir, intra_op_threads=threads)
         # Crops and renders come with the benchmark: the network's loop is all that runs on them.
         self.pipeline: RefinementLoop | RefinementPipeline = RefinementLoop(self.model, pose_readout or None)
+        # the readouts that align to the object's silhouette need its contour templates (from its mesh)
+        needs = self.pipeline.readout.needs_contour_templates
+        if needs and objects is None:
+            raise ValueError(f"the {self.pipeline.readout.name} readout needs the objects' meshes: "
+                             "a BOP set needs --meshes (its models folder)")
+        self.templates = BenchmarkTemplates(objects) if needs else None
         self.score_iterations = score_iterations
         self.never_worse = never_worse
 
@@ -44,14 +52,22 @@ class OnnxGMFlow:
     def object_id(self, batch: dict[str, np.ndarray], i: int) -> str:
         return str(int(batch["shape_seed"][i]))
 
+    def close(self) -> None:
+        if self.templates is not None:
+            self.templates.close()
+
     def prepared(self, batch: dict[str, np.ndarray]) -> list:
         """The batch's stored crops and renders as the pipeline's per-request objects."""
         symmetric = batch.get("symmetric", np.zeros(len(batch["diameter"]), bool))
         return [prepare_rendered(RefineTarget(self.object_id(batch, i), batch["pose_init"][i].astype(np.float64),
                                               self.never_worse, bool(symmetric[i])),
                                  batch["K_crop"][i].astype(np.float64), batch["target"][i], batch["source"][i],
-                                 batch["source_depth"][i])
+                                 batch["source_depth"][i], contour_templates=self.contour_templates(batch, i))
                 for i in range(len(batch["diameter"]))]
+
+    def contour_templates(self, batch: dict[str, np.ndarray], i: int):
+        """Sample ``i``'s object's contour templates where the readout needs them, else None."""
+        return self.templates.get(int(batch["shape_seed"][i])) if self.templates is not None else None
 
     def refine(self, batch: dict[str, np.ndarray], iterations: int) -> tuple[list[np.ndarray], np.ndarray]:
         prepared = self.prepared(batch)
@@ -74,7 +90,7 @@ class OnnxGMFlowPasses(OnnxGMFlow):
     def __init__(self, model_dir: str, threads: int, steps: int,
                  objects: "ProceduralObjects | GeneratedObjects | CatalogObjects", polish: int = 0,
                  pose_readout: str = "", never_worse: bool = False) -> None:
-        super().__init__(model_dir, threads, pose_readout, steps, never_worse)
+        super().__init__(model_dir, threads, pose_readout, steps, never_worse, objects)
         self.steps = steps
         self.polish_iterations = polish
         # passes after the first crop and render from the full image, as the service does
@@ -109,6 +125,7 @@ class OnnxGMFlowPasses(OnnxGMFlow):
         return per_pass, np.array([r.score for r in results])
 
     def close(self) -> None:
+        super().close()
         self.pipeline.renderers.close()
         self.pipeline.polish_renderers.close()
 
@@ -172,7 +189,7 @@ def make_refiner(cfg: EvalConfig,
         return OnnxGMFlowPasses(cfg.model, cfg.threads, cfg.default_iterations, objects, cfg.polish, cfg.pose_readout,
                                 cfg.never_worse)
     if cfg.backend == "onnx":
-        return OnnxGMFlow(cfg.model, cfg.threads, cfg.pose_readout, cfg.default_iterations, cfg.never_worse)
+        return OnnxGMFlow(cfg.model, cfg.threads, cfg.pose_readout, cfg.default_iterations, cfg.never_worse, objects)
     if cfg.backend == "torch":
         return TorchGMFlow(cfg.checkpoint or str(Path(cfg.model) / "checkpoint.pt"), cfg.threads)
     raise ValueError(f"unknown backend {cfg.backend!r}")

@@ -1,0 +1,66 @@
+"""The contour stage of a pass: the photometric and the contour alignment in one optimisation.
+
+The stage combines the two image alignments in one optimisation: the photometric alignment
+(``service.alignment``) first, as the shipped readout runs it, then the contour alignment
+(``service.contour``) from its result with the photometric energy's local quadratic model
+(its Gauss-Newton Hessian and gradient there, times ``photometric_weight``) added to the contour
+energy.  Where the object is textured, that model is sharp in rotation and image position and
+the contour mostly adds depth (the object's scale); where it is flat-coloured, the model is
+nearly flat and the silhouette decides.  The weight was chosen on held-out training-split
+samples (``research/probes/contour_probe.py``, docs/accuracy.md "Contour alignment").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from service.alignment import AlignmentConfig, PhotometricAlignment, usable_pixels
+from service.contour import ContourConfig, ContourPrior, ObjectColours, VisibilityEvidence, align_contour
+from service.contour_templates import ContourTemplates
+
+if TYPE_CHECKING:
+    from service.pipeline import PreparedObject
+
+
+@dataclass(frozen=True)
+class StageConfig:
+    start: str = "aligned"  # the contour alignment starts from the photometric result ("aligned") or the fit ("fit")
+    photometric_weight: float = 1.0  # the photometric model's weight in the contour energy (0: contour alone)
+    contour: ContourConfig = field(default_factory=ContourConfig)
+
+
+class ContourStage:
+    """One pass's contour stage on one prepared object (the module docstring)."""
+
+    def __init__(self, config: StageConfig = StageConfig()) -> None:
+        self.config = config
+
+    def refine(self, p: PreparedObject, templates: ContourTemplates, fit: np.ndarray, aligned: np.ndarray,
+               confirmed: np.ndarray | None) -> np.ndarray:
+        """The pose after the contour stage, from the readout's ``fit`` and its photometric
+        alignment ``aligned`` (4x4 T_co each); ``confirmed`` (C,) the cells the image confirms."""
+        cfg = self.config
+        start = aligned if cfg.start == "aligned" else fit
+        cells = None if confirmed is None or confirmed.sum() < cfg.contour.min_confirmed_cells else confirmed
+        prior = self.photometric_prior(p, start, cells) if cfg.photometric_weight > 0 else None
+        visibility = None
+        if confirmed is not None:
+            visibility = VisibilityEvidence(p.projector.coarse_mask, confirmed, p.target.initial_pose, p.K_crop,
+                                            p.projector.stride, cfg.contour)
+        colours = ObjectColours(p.render_rgb, p.mask, cfg.contour)
+        return align_contour(templates, p.target_crop, p.K_crop, start, visibility, prior, cfg.contour, colours).pose
+
+    def photometric_prior(self, p: PreparedObject, pose: np.ndarray, cells: np.ndarray | None) -> ContourPrior | None:
+        """The photometric cost's quadratic model about ``pose``: the cost is r^T r, so its gradient
+        is 2 J^T r and its Gauss-Newton Hessian 2 J^T J."""
+        pixels = usable_pixels(p.projector, p.mask, p.render_rgb, cells, AlignmentConfig.max_pixels)
+        if pixels is None or len(pixels.points) < AlignmentConfig.min_pixels:
+            return None
+        problem = PhotometricAlignment(pixels, p.K_crop, p.target_crop)
+        residual, _, cache = problem.evaluate(pose)
+        H, g = problem.normal_equations(pose, cache, residual)
+        w = 2.0 * self.config.photometric_weight
+        return ContourPrior(w * H, w * g)
