@@ -159,8 +159,11 @@ build_image() {
   # layer even when that stage changed (containers/buildah#4522 and #6609, fixed upstream in
   # 2026), which kept the previous build's wheels here; so every build runs every step (the base
   # image stays cached).
-  run "${BUILDAH[@]}" bud --format docker --isolation chroot --layers --no-cache --pull=never "${ca[@]}" \
-    --build-arg "PYTHON_IMAGE=$BASE_IMAGE" --tag "$IMAGE" --file "$ROOT/Dockerfile" "$ROOT"
+  run "${BUILDAH[@]}" bud --format docker --isolation chroot --layers --no-cache --force-rm --pull=never \
+    "${ca[@]}" --build-arg "PYTHON_IMAGE=$BASE_IMAGE" --tag "$IMAGE" --file "$ROOT/Dockerfile" "$ROOT"
+  # The intermediate images are never reused (--no-cache) and, with vfs, each holds a full copy
+  # of its filesystem: drop them (the base and the image are tagged, so they stay).
+  run "${BUILDAH[@]}" rmi --prune
 }
 
 # ----------------------------------------------------------------------------- test

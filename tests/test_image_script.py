@@ -104,6 +104,7 @@ def test_build_runs_the_dockerfile_in_docker_format_on_the_local_base(cache):
         assert flag in bud, flag
     assert bud.endswith(str(REPO_ROOT)) and "--volume" not in bud
     assert lines.index(only(lines, "debootstrap")) < lines.index(bud)  # the base first, when missing
+    assert "--force-rm" in bud and lines.index(only(lines, " rmi --prune")) > lines.index(bud)
     with_ca = only(commands("build", GMFLOW_IMAGE_CACHE=cache, CA_BUNDLE="/tmp/ca.pem"), " bud ")
     assert "--volume /tmp/ca.pem:/etc/ssl/certs/ca-certificates.crt:ro" in with_ca
 
