@@ -103,6 +103,8 @@ class Outline:
     points: np.ndarray  # (L, 3) object frame
     uv: np.ndarray  # (L, 2) crop px
     normals: np.ndarray  # (L, 2) unit, outward
+    view: int = -1  # the template view the points come from
+    keep: np.ndarray | None = None  # (L_view,) which of the view's points these are (in front of the camera)
 
     @staticmethod
     def at(templates: ContourTemplates, pose: np.ndarray, K: np.ndarray, max_points: int) -> Outline:
@@ -117,7 +119,7 @@ class Outline:
         n2 = (normal_cam[:, :2] - normal_cam[:, 2:3] * cam[:, :2] / z) * np.array([K[0, 0], K[1, 1]])
         n2 /= np.linalg.norm(n2, axis=1, keepdims=True) + 1e-12
         keep = (z[:, 0] > 1e-3) & np.isfinite(uv).all(axis=1)
-        return Outline(points[keep], uv[keep], n2[keep])
+        return Outline(points[keep], uv[keep], n2[keep], view, keep)
 
 
 class ColourModel:
@@ -336,6 +338,7 @@ class ContourAlignment:
         self.target_crop = target_crop
         # the render's colours: where occlusion handling is on, lines whose inside shows none are hidden
         self.object_colours = object_colours if config.occlusion else None
+        self._shown: dict[int, np.ndarray] = {}  # template view -> its points' lines shown (1) or hidden (0)
         self.colours = ColourModel(target_crop, config)
         self.lines = CorrespondenceLines(config)
         self.size = target_crop.shape[0]
@@ -369,14 +372,20 @@ class ContourAlignment:
 
     def shown(self, outline: Outline) -> np.ndarray:
         """(L,) 0 for lines whose inner band shows too few of the render's colours (hidden by an
-        occluder of another colour), else 1; all 1 without occlusion handling."""
+        occluder of another colour), else 1; all 1 without occlusion handling.  Judged where a
+        template view's points are first used (the start, for most): judged again as the outline
+        moves, a hidden line's band would slide onto the visible part and pull it further."""
         if self.object_colours is None or not self.object_colours.informative:
             return np.ones(len(outline.uv))
-        near, far = self.config.colour_band_px
-        offsets = np.arange(near, far + 1e-9, 1.0)
-        inner = outline.uv[:, None, :] - offsets[None, :, None] * outline.normals[:, None, :]
-        share = self.object_colours.object_like(self.target_crop, inner)
-        return (share >= self.config.min_object_like).astype(np.float64)
+        if outline.view not in self._shown:
+            near, far = self.config.colour_band_px
+            offsets = np.arange(near, far + 1e-9, 1.0)
+            inner = outline.uv[:, None, :] - offsets[None, :, None] * outline.normals[:, None, :]
+            share = self.object_colours.object_like(self.target_crop, inner)
+            flags = np.ones(len(outline.keep))
+            flags[outline.keep] = share >= self.config.min_object_like
+            self._shown[outline.view] = flags
+        return self._shown[outline.view][outline.keep]
 
     def solve(self, pose: np.ndarray, visibility: VisibilityEvidence | None = None,
               prior: ContourPrior | None = None) -> ContourResult:

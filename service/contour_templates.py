@@ -40,11 +40,14 @@ from scipy.spatial import cKDTree
 
 from service.rendering import Renderer, SceneItem
 
-# (T_co 4x4, K 3x3, side px, near m, far m) -> (side, side) depth in metres, 0 off the object
-DepthRender = Callable[[np.ndarray, np.ndarray, int, float, float], np.ndarray]
+# (T_co 4x4 of each copy of the mesh, K 3x3, side px, near m, far m) -> (side, side) depth in
+# metres of all copies in one render, 0 off them
+DepthRender = Callable[[list[np.ndarray], np.ndarray, int, float, float], np.ndarray]
 
 TEMPLATE_DISTANCE_DIAMETERS = 50.0  # camera distance of the template views: nearly orthographic (see below)
-TEMPLATE_IMAGE_PX = 128  # side of each view's mask (the object spans ~70 % of it): the service's crop renderers' size
+TEMPLATE_IMAGE_PX = 128  # side of each view's mask (the object spans ~70 % of it)
+TILES = 4  # views per render along each side: 16 copies of the mesh in a 512 x 512 render
+TEMPLATE_RENDER_PX = TILES * TEMPLATE_IMAGE_PX  # the side of a template renderer's viewport
 VIEW_SUBDIVISIONS = 3  # icosphere subdivisions of the view directions: 642 views, the nearest within ~4.6 degrees
 POINTS_PER_VIEW = 200
 
@@ -115,56 +118,86 @@ class TemplateBuilder:
         self.edge_vertices, self.edge_faces = _shared_edges(faces)  # (E, 2), (E, 2)
 
     def build(self, directions: np.ndarray, points_per_view: int, depth_render: DepthRender) -> ContourTemplates:
+        """Templates for every view in ``directions`` (V, 3): ``TILES`` x ``TILES`` views per
+        render, one copy of the mesh per tile (a render's cost is mostly per call)."""
         n = len(directions)
         points = np.zeros((n, points_per_view, 3), np.float32)
         normals = np.zeros((n, points_per_view, 3), np.float32)
-        for k, direction in enumerate(directions):
-            points[k], normals[k] = self.view(direction, points_per_view, depth_render)
+        per_render = TILES * TILES
+        for first in range(0, n, per_render):
+            batch = directions[first:first + per_render]
+            for k, (p, q) in enumerate(self.views(batch, points_per_view, depth_render)):
+                points[first + k], normals[first + k] = p, q
         return ContourTemplates(directions.astype(np.float32), points, normals, self.centre.astype(np.float32),
                                 2.0 * self.radius)
 
-    def view(self, direction: np.ndarray, count: int, depth_render: DepthRender) -> tuple[np.ndarray, np.ndarray]:
-        """((count, 3) outline points, (count, 3) outward normals) seen from ``direction``."""
+    def views(self, directions: np.ndarray, count: int,
+              depth_render: DepthRender) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Per direction ((count, 3) outline points, (count, 3) outward normals), from one render.
+
+        Camera frame: the render's camera at the origin, tile (a, b) centred on the ray ``ray_i``;
+        copy i sits ``distance`` along it, turned so that the camera lies along ``directions[i]``
+        from it (``R_i v_i = -ray_i``): each tile shows exactly that view, from that distance."""
+        tile = TEMPLATE_IMAGE_PX
+        side = TILES * tile
         distance = TEMPLATE_DISTANCE_DIAMETERS * 2.0 * self.radius
-        camera = self.centre + distance * direction  # object frame
-        forward = -direction
-        up = np.array([0.0, 0.0, 1.0]) if abs(forward[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
-        x_axis = np.cross(forward, up)
-        x_axis /= np.linalg.norm(x_axis)
-        y_axis = np.cross(forward, x_axis)
-        rotation = np.stack([x_axis, y_axis, forward])  # rows: camera axes in the object frame (x right, y down)
-        size = TEMPLATE_IMAGE_PX
-        focal = 0.35 * size * distance / self.radius  # the bounding sphere spans ~70 % of the view
-        principal = (size - 1) / 2.0
+        focal = 0.35 * tile * distance / self.radius  # the bounding sphere spans ~70 % of a tile
+        principal = (side - 1) / 2.0
         K = np.array([[focal, 0.0, principal], [0.0, focal, principal], [0.0, 0.0, 1.0]])
-        pose = np.eye(4)  # T_co of the view: X_cam = rotation (X - camera)
-        pose[:3, :3], pose[:3, 3] = rotation, -rotation @ camera
-
-        def project(p: np.ndarray) -> np.ndarray:
-            cam = (p - camera) @ rotation.T
-            return focal * cam[:, :2] / cam[:, 2:3] + principal
-
-        mask = (depth_render(pose, K, size, distance - 2.0 * self.radius, distance + 2.0 * self.radius) > 0)
-        mask = mask.astype(np.uint8)
-        # the outline: every boundary of the mask, outer ones and holes, as closed pixel chains
-        chains, _ = cv2.findContours(mask, cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
-        chains = [c[:, 0, :].astype(np.float64) for c in chains if len(c) >= 8]
-        edge_points = self._silhouette_edge_points(camera, project)
-        if not chains or len(edge_points) == 0:
-            return np.zeros((count, 3)), np.zeros((count, 3))
-        samples = _evenly_along(chains, count)  # (count, 2) boundary pixel centres
-        # outward normal from the smoothed signed distance to the outline
+        poses, corners = [], []
+        for i, direction in enumerate(directions):
+            corner = np.array([(i % TILES) * tile, (i // TILES) * tile], dtype=np.float64)
+            centre_px = corner + (tile - 1) / 2.0
+            ray = np.array([(centre_px[0] - principal) / focal, (centre_px[1] - principal) / focal, 1.0])
+            ray /= np.linalg.norm(ray)
+            rotation = _frame(ray) @ _frame(-direction).T  # object frame -> camera frame
+            pose = np.eye(4)  # X_cam = rotation (X - centre) + distance ray
+            pose[:3, :3], pose[:3, 3] = rotation, distance * ray - rotation @ self.centre
+            poses.append(pose)
+            corners.append(corner)
+        depth = depth_render(poses, K, side, distance - 2.0 * self.radius, distance + 2.0 * self.radius)
+        mask = (depth > 0).astype(np.uint8)
+        # outward normals from the smoothed signed distance to the outline (tiles do not touch)
         signed = (cv2.distanceTransform(1 - mask, cv2.DIST_L2, 5) - cv2.distanceTransform(mask, cv2.DIST_L2, 5))
         signed = cv2.GaussianBlur(signed, (0, 0), 1.5)
         grad_u = cv2.Sobel(signed, cv2.CV_32F, 1, 0, ksize=3) / 8.0
         grad_v = cv2.Sobel(signed, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+        out = []
+        for direction, pose, corner in zip(directions, poses, corners):
+            out.append(self._tile(direction, pose, K, corner, mask, grad_u, grad_v, count))
+        return out
+
+    def _tile(self, direction: np.ndarray, pose: np.ndarray, K: np.ndarray, corner: np.ndarray, mask: np.ndarray,
+              grad_u: np.ndarray, grad_v: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
+        tile = TEMPLATE_IMAGE_PX
+        x0, y0 = int(corner[0]), int(corner[1])
+        # the outline: every boundary of the tile's mask, outer ones and holes, as closed pixel chains
+        chains, _ = cv2.findContours(np.ascontiguousarray(mask[y0:y0 + tile, x0:x0 + tile]), cv2.RETR_LIST,
+                                     cv2.CHAIN_APPROX_NONE)
+        chains = [c[:, 0, :].astype(np.float64) + corner for c in chains if len(c) >= 8]
+        camera = -pose[:3, :3].T @ pose[:3, 3]  # the camera centre in the object frame
+
+        def project(p: np.ndarray) -> np.ndarray:
+            cam = p @ pose[:3, :3].T + pose[:3, 3]
+            return cam[:, :2] / cam[:, 2:3] * K[0, 0] + K[:2, 2]
+
+        edge_points = self._silhouette_edge_points(camera, project)
+        if not chains or len(edge_points) == 0:
+            return np.zeros((count, 3)), np.zeros((count, 3))
+        samples = _evenly_along(chains, count)  # (count, 2) boundary pixel centres
         normal_2d = np.stack([_bilinear(grad_u, samples), _bilinear(grad_v, samples)], axis=1)
         normal_2d /= np.linalg.norm(normal_2d, axis=1, keepdims=True) + 1e-12
         # the 3D point: the silhouette-edge point nearest the outline half a pixel out of the
         # boundary pixel (edge points every ~0.5 px: exact on the mesh, unlike a depth lookup)
         _, nearest = cKDTree(project(edge_points)).query(samples + 0.5 * normal_2d)
-        normal_3d = normal_2d[:, :1] * x_axis + normal_2d[:, 1:] * y_axis
-        return edge_points[nearest], normal_3d
+        outline = edge_points[nearest]
+        # the 3D normal: one pixel along the image normal at the point's depth, in the object
+        # frame, without its component along the view direction
+        depth = (outline @ pose[:3, :3].T + pose[:3, 3])[:, 2:3]
+        step_cam = np.concatenate([normal_2d / K[0, 0] * depth, np.zeros_like(depth)], axis=1)
+        step = step_cam @ pose[:3, :3]  # camera -> object frame (R^T applied to each row)
+        step -= (step @ direction)[:, None] * direction
+        return outline, step / (np.linalg.norm(step, axis=1, keepdims=True) + 1e-12)
 
     def _silhouette_edge_points(self, camera: np.ndarray, project: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
         """(P, 3) points every ~0.5 px along the edges between a face turned towards ``camera``
@@ -198,8 +231,16 @@ def mesh_templates(mesh: object, depth_render: DepthRender, subdivisions: int = 
 
 def renderer_depth(renderer: Renderer, key: Hashable, mesh: object) -> DepthRender:
     """A :data:`DepthRender` of ``mesh`` by one of the service's GL renderers (this thread's)."""
-    return lambda pose, K, size, near, far: renderer.render([SceneItem(key, mesh, pose)], K, size, size, depth_only=True,
-                                                            znear=near, zfar=far).depth
+    return lambda poses, K, size, near, far: renderer.render([SceneItem(key, mesh, pose) for pose in poses], K, size,
+                                                             size, depth_only=True, znear=near, zfar=far).depth
+
+
+def _frame(axis: np.ndarray) -> np.ndarray:
+    """(3, 3) an orthonormal right-handed basis (columns) whose third column is ``axis`` (unit)."""
+    helper = np.array([0.0, 0.0, 1.0]) if abs(axis[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    first = np.cross(helper, axis)
+    first /= np.linalg.norm(first)
+    return np.stack([first, np.cross(axis, first), axis], axis=1)
 
 
 def _welded(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -27,7 +27,7 @@ from service import geometry as geo
 from service.calibration import Scorer, make_scorer
 from service.catalog import ObjectCatalog
 from service.classical import ClassicalConfig, ClassicalRefiner, RigidObject, polish_config
-from service.contour_templates import ContourTemplates, mesh_templates, renderer_depth
+from service.contour_templates import TEMPLATE_RENDER_PX, ContourTemplates, mesh_templates, renderer_depth
 from service.errors import InvalidArgument
 from service.model import OnnxRefinerModel
 from service.readout import cells_to_fit, confirmed_cells, make_readout
@@ -254,6 +254,8 @@ class RefinementPipeline:
         self.polish_renderers = polish_renderers or RendererPool(self.polish_config.crop_size,
                                                                  self.polish_config.crop_size)
         self._polishers = threading.local()  # one ClassicalRefiner (renderer + DIS state) per thread
+        # contour templates render 16 views at a time at their own size (contexts made on first use)
+        self.template_renderers = RendererPool(TEMPLATE_RENDER_PX, TEMPLATE_RENDER_PX)
 
     @property
     def pose_readout(self) -> str:
@@ -291,8 +293,8 @@ class RefinementPipeline:
 
     def contour_templates(self, object_id: str) -> ContourTemplates:
         """The object's contour templates (service.contour_templates), built on first use with this
-        thread's renderer and kept with its mesh in the catalog, whose bound counts their bytes."""
-        renderer = self.renderers.get()
+        thread's template renderer and kept with its mesh in the catalog, whose bound counts their bytes."""
+        renderer = self.template_renderers.get()
         return self.catalog.derived(object_id, "contour_templates",
                                     lambda obj: mesh_templates(obj.mesh, renderer_depth(renderer, object_id, obj.mesh)))
 

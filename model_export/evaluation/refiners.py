@@ -128,6 +128,7 @@ class OnnxGMFlowPasses(OnnxGMFlow):
         super().close()
         self.pipeline.renderers.close()
         self.pipeline.polish_renderers.close()
+        self.pipeline.template_renderers.close()
 
 
 class TorchGMFlow:

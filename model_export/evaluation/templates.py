@@ -10,7 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from service.contour_templates import TEMPLATE_IMAGE_PX, VIEW_SUBDIVISIONS, ContourTemplates, mesh_templates, renderer_depth
+from service.contour_templates import (TEMPLATE_IMAGE_PX, TEMPLATE_RENDER_PX, VIEW_SUBDIVISIONS, ContourTemplates,
+                                       mesh_templates, renderer_depth)
 from service.rendering import Renderer
 
 
@@ -34,14 +35,14 @@ class BenchmarkTemplates:
         if object_id in self._cache:
             self._cache.move_to_end(object_id)
             return self._cache[object_id]
-        path = self.folder / f"{object_id}-s{self.subdivisions}-{TEMPLATE_IMAGE_PX}px.npz" if self.folder else None
+        path = self.folder / f"{object_id}-s{self.subdivisions}-{TEMPLATE_IMAGE_PX}px-tiled.npz" if self.folder else None
         if path is not None and path.exists():
             with np.load(path) as z:
                 templates = ContourTemplates(z["directions"], z["points"], z["normals"], z["centre"],
                                              float(z["diameter"]))
         else:
             if self._renderer is None:
-                self._renderer = Renderer(TEMPLATE_IMAGE_PX, TEMPLATE_IMAGE_PX)
+                self._renderer = Renderer(TEMPLATE_RENDER_PX, TEMPLATE_RENDER_PX)
             mesh = self.objects.mesh(object_id)
             started = time.perf_counter()
             templates = mesh_templates(mesh, renderer_depth(self._renderer, ("templates", object_id), mesh),
