@@ -100,27 +100,13 @@ class LogisticHead:
         return np.array([FEATURE_NAMES.index(n) for n in self.features], dtype=np.intp)
 
     def basis(self, features: np.ndarray) -> np.ndarray:
-        """(..., len(features)) the head's features -> (..., basis size): per feature, z and then
-        its hinges (the weights' order)."""
+        """(..., len(features)) the head's features -> (..., basis size)."""
         z = (np.asarray(features, dtype=np.float64) - self.mean) / self.scale
-        which, at, order = self._hinges
-        return np.concatenate([z, np.maximum(z[..., which] - at, 0.0)], axis=-1)[..., order]
-
-    @property
-    def _hinges(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(feature of each hinge, its knot, the permutation from [z, hinges] to the weights' order)."""
-        cached = self.__dict__.get("_hinge_cache")
-        if cached is None:
-            which = np.array([j for j, knots in enumerate(self.knots) for _ in knots], dtype=np.intp)
-            at = np.array([k for knots in self.knots for k in knots], dtype=np.float64)
-            order, hinge = [], len(self.knots)
-            for j, knots in enumerate(self.knots):
-                order.append(j)
-                order.extend(range(hinge, hinge + len(knots)))
-                hinge += len(knots)
-            cached = (which, at, np.array(order, dtype=np.intp))
-            object.__setattr__(self, "_hinge_cache", cached)  # frozen: computed once, on first use
-        return cached
+        columns = []
+        for j, knots in enumerate(self.knots):
+            columns.append(z[..., j])
+            columns.extend(np.maximum(z[..., j] - k, 0.0) for k in knots)
+        return np.stack(columns, axis=-1)
 
     def logistic(self, features: np.ndarray) -> np.ndarray:
         logit = self.basis(features) @ self.weights + self.bias
