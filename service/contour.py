@@ -52,15 +52,13 @@ _STEP_WINDOW = 3  # segments either side of a candidate contour where the smooth
 @dataclass(frozen=True)
 class ContourConfig:
     scales: tuple[int, ...] = (4, 2, 1)  # px per line segment, coarse to fine (colour models once per scale)
-    iterations_per_scale: int = 4  # accepted Newton steps per scale, each on lines through the current outline
-    max_retries: int = 3  # a step that does not explain the lines better is retried with 4x the regularisation
+    iterations_per_scale: int = 3  # accepted Newton steps per scale, each on lines through the current outline
+    max_retries: int = 2  # a step that does not explain the lines better is retried with 4x the regularisation
     fit_floor: float = 5.0  # nats: the most one line can lower the fit (a hidden or cluttered line)
-    max_lines: int = 200  # correspondence lines (template points used, evenly along the outline)
+    max_lines: int = 100  # correspondence lines (template points used, evenly along the outline)
     positions: int = 13  # candidate contour locations per line (odd: the current one is a candidate)
     margin_segments: int = 4  # segments beyond the outermost candidates on each side of a line
     histogram_bins: int = 16  # per RGB channel
-    colour_sectors: int = 8  # local histograms: angular sectors of the outline
-    local_share: float = 0.5  # the local histograms' share against the global one
     colour_band_px: tuple[float, float] = (2.0, 10.0)  # colour models from this far inside/outside the outline
     step_amplitude: float = 0.43  # the smoothed step's probability of object is 0.5 +- this far from the contour
     step_slope_segments: float = 0.5  # its width, in segments
@@ -146,10 +144,9 @@ class ColourModel:
 
     def fit(self, outline: Outline, line_weights: np.ndarray | None = None) -> ColourPosterior:
         """Foreground histograms of the pixels ``colour_band_px`` inside ``outline``, background
-        ones of those as far outside: one pair over the whole outline and one per angular sector
-        around its centre (RBOT's local histograms: a cluttered background differs from side to
-        side), blended ``local_share`` : 1 - ``local_share``.  Lines of zero ``line_weights``
-        (hidden ones) are left out."""
+        ones of those as far outside, and from them every crop pixel's P(object | colour).  Lines
+        of zero ``line_weights`` (hidden ones) are left out.  (Per-sector local histograms, as
+        RBOT's, measured no better on held-out samples: docs/accuracy.md "Contour alignment".)"""
         cfg = self.config
         near, far = cfg.colour_band_px
         offsets = np.arange(near, far + 1e-9, 1.0)
@@ -157,48 +154,36 @@ class ColourModel:
         inside, outside = self.bins_at(outline.uv[:, None, :] - band), self.bins_at(outline.uv[:, None, :] + band)
         if line_weights is not None:
             inside[line_weights <= 0], outside[line_weights <= 0] = -1, -1
-        sectors = ColourPosterior.sectors_of(outline, cfg.colour_sectors)  # (L,)
         count = cfg.histogram_bins ** 3
-        per_sample = np.broadcast_to(sectors[:, None], inside.shape)
-        fg = _histograms(inside, per_sample, cfg.colour_sectors, count)  # (K + 1, B): sectors, then all
-        bg = _histograms(outside, per_sample, cfg.colour_sectors, count)
-        share = cfg.local_share
-        fg = share * fg[:-1] + (1.0 - share) * fg[-1:]
-        bg = share * bg[:-1] + (1.0 - share) * bg[-1:]
-        return ColourPosterior(self, (fg / (fg + bg)).astype(np.float32))
+        fg, bg = _histogram(inside, count), _histogram(outside, count)
+        table = (fg / (fg + bg)).astype(np.float32)
+        probability = table[self.index]  # (S, S)
+        probability[~self.valid] = 0.5  # outside the camera image: no evidence either way
+        return ColourPosterior(probability)
 
 
 class ColourPosterior:
-    """P(object | colour) per angular sector of the outline (``table`` (K, bins^3))."""
+    """Every crop pixel's P(object | colour), and its averages over line segments."""
 
-    def __init__(self, model: ColourModel, table: np.ndarray) -> None:
-        self.model = model
-        self.table = table
+    def __init__(self, probability: np.ndarray) -> None:
+        self.probability = probability  # (S, S) float32
+        self.size = probability.shape[0]
+        self._smoothed: dict[int, np.ndarray] = {1: probability}
 
-    @staticmethod
-    def sectors_of(outline: Outline, sectors: int) -> np.ndarray:
-        """(L,) each outline point's sector: its angle about the outline's mean point, in ``sectors`` parts."""
-        offset = outline.uv - outline.uv.mean(axis=0)
-        angle = np.arctan2(offset[:, 1], offset[:, 0])  # (-pi, pi]
-        return np.minimum(((angle + np.pi) / (2 * np.pi) * sectors).astype(np.intp), sectors - 1)
-
-    def along(self, outline: Outline, uv: np.ndarray) -> np.ndarray:
-        """(L, n) object probabilities at ``uv`` (L, n, 2), sampled on the lines of ``outline``'s
-        points (each in its point's sector); 0.5 (no evidence) off the crop or the image."""
-        bins = self.model.bins_at(uv)
-        sector = self.sectors_of(outline, len(self.table))
-        probability = self.table[sector[:, None], np.maximum(bins, 0)]
-        return np.where(bins >= 0, probability, np.float32(0.5))
+    def segment_means(self, scale: int) -> np.ndarray:
+        """(S, S) the probability box-filtered over about ``scale`` px square (a segment's mean,
+        sampled at its centre)."""
+        if scale not in self._smoothed:
+            side = 2 * (scale // 2) + 1  # odd: an even box would shift the mean by half a pixel
+            self._smoothed[scale] = cv2.blur(self.probability, (side, side))
+        return self._smoothed[scale]
 
 
-def _histograms(bins: np.ndarray, sector: np.ndarray, sectors: int, count: int) -> np.ndarray:
-    """(sectors + 1, count): normalised histograms of ``bins`` (-1 = no sample) per sector and over all."""
-    ok = bins >= 0
-    flat = sector[ok] * count + bins[ok]
-    hist = np.bincount(flat, minlength=sectors * count).reshape(sectors, count).astype(np.float64)
-    hist = np.vstack([hist, hist.sum(axis=0, keepdims=True)])
+def _histogram(bins: np.ndarray, count: int) -> np.ndarray:
+    """(count,) the normalised histogram of ``bins`` (-1 = no sample)."""
+    hist = np.bincount(bins[bins >= 0], minlength=count).astype(np.float64)
     # a little of every colour: a colour one side never showed is unlikely there, not impossible
-    return hist / np.maximum(hist.sum(axis=1, keepdims=True), 1e-9) + 1.0 / (count * 16)
+    return hist / max(hist.sum(), 1e-9) + 1.0 / (count * 16)
 
 
 @dataclass
@@ -226,14 +211,13 @@ class CorrespondenceLines:
         half = (cfg.positions - 1) // 2
         segments = np.arange(-(half + cfg.margin_segments), half + cfg.margin_segments + 1) * float(scale)  # (J,) px
         candidates = np.arange(-half, half + 1) * float(scale)  # (P,) px
-        # each segment's probability: the mean over its ``scale`` pixels along the line
-        within = (np.arange(scale) - (scale - 1) / 2.0)  # (scale,) px
-        along = (segments[:, None] + within[None, :]).reshape(-1)  # (J * scale,)
-        uv = outline.uv[:, None, :] + along[None, :, None] * outline.normals[:, None, :]  # (L, J * scale, 2)
-        sampled = posterior.along(outline, uv).reshape(len(uv), len(segments), scale).mean(axis=-1)  # (L, J)
-        size = posterior.model.size
-        centre = outline.uv
-        in_crop = ((centre >= 0) & (centre <= size - 1)).all(axis=-1)  # (L,)
+        uv = outline.uv[:, None, :] + segments[None, :, None] * outline.normals[:, None, :]  # (L, J, 2)
+        # each segment's probability: the box-filtered probability at its centre; 0.5 (no
+        # evidence) beyond the crop
+        sampled = cv2.remap(posterior.segment_means(scale), uv[..., 0].astype(np.float32), uv[..., 1].astype(np.float32),
+                            cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.5)
+        size = posterior.size
+        in_crop = ((outline.uv >= 0) & (outline.uv <= size - 1)).all(axis=-1)  # (L,) the line's centre
         p_object = np.clip(sampled.astype(np.float64), 1e-3, 1.0 - 1e-3)  # (L, J)
         log_like, no_contour = self._log_likelihoods(p_object)  # (L, P), (L,)
         best = log_like.max(axis=1)

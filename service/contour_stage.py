@@ -28,7 +28,11 @@ if TYPE_CHECKING:
 @dataclass(frozen=True)
 class StageConfig:
     start: str = "aligned"  # the contour alignment starts from the photometric result ("aligned") or the fit ("fit")
-    photometric_weight: float = 1.0  # the photometric model's weight in the contour energy (0: contour alone)
+    # the photometric model's weight in the contour energy (0: contour alone), for an object with at
+    # least min_confirmed_cells confirmed cells (textured, visible) and for one with fewer (a flat one:
+    # its shading gives the photometric cost a confident but uninformative minimum)
+    photometric_weight: float = 1.0
+    photometric_weight_unconfirmed: float = 0.0
     contour: ContourConfig = field(default_factory=ContourConfig)
 
 
@@ -45,7 +49,8 @@ class ContourStage:
         cfg = self.config
         start = aligned if cfg.start == "aligned" else fit
         cells = None if confirmed is None or confirmed.sum() < cfg.contour.min_confirmed_cells else confirmed
-        prior = self.photometric_prior(p, start, cells) if cfg.photometric_weight > 0 else None
+        weight = cfg.photometric_weight if cells is not None else cfg.photometric_weight_unconfirmed
+        prior = self.photometric_prior(p, start, cells, weight) if weight > 0 else None
         visibility = None
         if confirmed is not None:
             visibility = VisibilityEvidence(p.projector.coarse_mask, confirmed, p.target.initial_pose, p.K_crop,
@@ -53,14 +58,14 @@ class ContourStage:
         colours = ObjectColours(p.render_rgb, p.mask, cfg.contour)
         return align_contour(templates, p.target_crop, p.K_crop, start, visibility, prior, cfg.contour, colours).pose
 
-    def photometric_prior(self, p: PreparedObject, pose: np.ndarray, cells: np.ndarray | None) -> ContourPrior | None:
-        """The photometric cost's quadratic model about ``pose``: the cost is r^T r, so its gradient
-        is 2 J^T r and its Gauss-Newton Hessian 2 J^T J."""
+    def photometric_prior(self, p: PreparedObject, pose: np.ndarray, cells: np.ndarray | None,
+                          weight: float) -> ContourPrior | None:
+        """``weight`` times the photometric cost's quadratic model about ``pose``: the cost is r^T r,
+        so its gradient is 2 J^T r and its Gauss-Newton Hessian 2 J^T J."""
         pixels = usable_pixels(p.projector, p.mask, p.render_rgb, cells, AlignmentConfig.max_pixels)
         if pixels is None or len(pixels.points) < AlignmentConfig.min_pixels:
             return None
         problem = PhotometricAlignment(pixels, p.K_crop, p.target_crop)
         residual, _, cache = problem.evaluate(pose)
         H, g = problem.normal_equations(pose, cache, residual)
-        w = 2.0 * self.config.photometric_weight
-        return ContourPrior(w * H, w * g)
+        return ContourPrior(2.0 * weight * H, 2.0 * weight * g)
