@@ -48,10 +48,10 @@ from model_export.evaluation.report import VISIBILITY_BINS, WORSE_MARGIN_D, auro
 from model_export.textures import APPEARANCE_CLASSES
 from model_export.evaluation.shards import load_benchmark
 from service import metrics
-from service.calibration import (CALIBRATED_KIND, CALIBRATION_FILE, CONSISTENCY_KIND, HEADS, Assessment,
+from service.calibration import (CALIBRATED_KIND, CALIBRATION_FILE, HEADS, Assessment,
                                  CalibratedScorer, ConsistencyScorer, LogisticHead, ScoreCalibration, Scorer)
 from service.model import OnnxRefinerModel
-from service.pipeline import RefinementLoop, RefineTarget, StageTimes, prepare_rendered
+from service.pipeline import RefinementLoop, RefineTarget, prepare_rendered
 from service.score_features import FEATURE_NAMES, POSE_FEATURES, ScoreInputs
 
 FOLDS = 5
@@ -74,15 +74,6 @@ class RecordingScorer(ConsistencyScorer):
         verdict = super().assess(inputs)
         self.features.append(verdict.features)
         return verdict
-
-
-class FormerScoreOnly(Scorer):
-    """The former score and nothing else: what the score stage cost before the calibration."""
-
-    kind = CONSISTENCY_KIND
-
-    def assess(self, inputs: ScoreInputs) -> Assessment:
-        return Assessment(inputs.consistency_score, False, 0.0)
 
 
 # ----------------------------------------------------------------------------- features
@@ -450,28 +441,46 @@ def merge(tables: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
     return out
 
 
+class TimedScorer(Scorer):
+    """A scorer that times each assessment of the scorer it wraps: wall and this thread's CPU time."""
+
+    def __init__(self, scorer: Scorer) -> None:
+        self.scorer = scorer
+        self.kind = scorer.kind
+        self.wall_ms: list[float] = []
+        self.cpu_ms: list[float] = []
+
+    def assess(self, inputs: ScoreInputs) -> Assessment:
+        wall, cpu = time.perf_counter(), time.thread_time()
+        verdict = self.scorer.assess(inputs)
+        self.cpu_ms.append(1e3 * (time.thread_time() - cpu))
+        self.wall_ms.append(1e3 * (time.perf_counter() - wall))
+        return verdict
+
+
 def score_cost(model_dir: str, data_dir: str, samples: int = 100, threads: int = 1) -> dict:
-    """Milliseconds of the score stage per object (batch 1, the model's default N) with the
-    model folder's scorer and with the former score alone, the two run alternately on the same
-    samples; the difference is what the calibrated score costs beyond what the readout computed."""
+    """What the model folder's score costs per object beyond what the readout computed: the
+    scorer's assessment (its features and heads), timed around each call at batch 1 and the
+    model's default N, as wall time and as CPU time of the thread (which a busy machine's other
+    processes do not inflate).  The former score's own consistency, computed before any scorer,
+    is not part of it."""
     model = OnnxRefinerModel(model_dir, intra_op_threads=threads)
-    loops = {"former": RefinementLoop(model, scorer=FormerScoreOnly()), "served": RefinementLoop(model)}
+    loop = RefinementLoop(model)
+    timed = TimedScorer(loop.scorer)
+    loop.scorer = timed
     data = load_benchmark(data_dir, samples)
-    ms: dict[str, list[float]] = {name: [] for name in loops}
     for i in range(len(data["diameter"])):
         symmetric = bool(data["symmetric"][i]) if "symmetric" in data else False
         prepared = prepare_rendered(RefineTarget(str(int(data["shape_seed"][i])), data["pose_init"][i].astype(np.float64),
                                                  symmetric=symmetric),
                                     data["K_crop"][i].astype(np.float64), data["target"][i], data["source"][i],
                                     data["source_depth"][i])
-        for name, loop in loops.items():
-            times = StageTimes()
-            loop.iterate([prepared], model.spec.default_iterations, times=times)
-            ms[name].append(times.ms["score"])
-    extra = np.array(ms["served"]) - np.array(ms["former"])
-    return {"samples": len(extra), "score_kind": loops["served"].score_kind, "threads": threads,
-            **{f"{name}_ms_median": round(float(np.median(v)), 3) for name, v in ms.items()},
-            "extra_ms_median": round(float(np.median(extra)), 3), "extra_ms_p90": round(float(np.percentile(extra, 90)), 3)}
+        loop.iterate([prepared], model.spec.default_iterations)
+    stats = {}
+    for name, values in (("cpu", timed.cpu_ms), ("wall", timed.wall_ms)):
+        stats[f"{name}_ms_median"] = round(float(np.median(values)), 3)
+        stats[f"{name}_ms_p90"] = round(float(np.percentile(values, 90)), 3)
+    return {"samples": len(timed.cpu_ms), "score_kind": timed.kind, "threads": threads, **stats}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -500,7 +509,7 @@ def main(argv: list[str] | None = None) -> None:
                    help="overall ADD-0.1d recall points the guard may cost to reach --worse-target")
     g.add_argument("--check-out", default="", help="folder for the check's report, diagram, table and samples")
     g.add_argument("--dry-run", action="store_true", help="report, do not write the model folder")
-    c = sub.add_parser("cost", help="time the score stage against the former score alone")
+    c = sub.add_parser("cost", help="time the score (features and heads) per object")
     c.add_argument("--model", default="models/gmflow-small")
     c.add_argument("--data", required=True, help="a shard folder")
     c.add_argument("--samples", type=int, default=100)

@@ -30,11 +30,10 @@ from service.readout import VISIBLE_NCC_THRESHOLD
 if TYPE_CHECKING:
     from service.pipeline import PreparedObject
 
-MAX_EVIDENCE_PIXELS = 2000  # rendered pixels the photometric checks sample (evenly)
+MAX_EVIDENCE_PIXELS = 800  # rendered pixels the photometric checks sample (evenly)
 MIN_CELL_PIXELS = 4  # a cell with fewer sampled pixels takes no part in the photometric checks
-MOTION_POINTS = 256  # object points that measure how far one pose is from another, in crop pixels
-MAX_SILHOUETTE_POINTS = 3000  # rendered points splatted for the outline at a pose
-DEPTH_PROBE_SCALE = 0.03  # the outline is also tried this much larger and smaller (depth off by ~3 %)
+MOTION_POINTS = 128  # object points that measure how far one pose is from another, in crop pixels
+MAX_SILHOUETTE_POINTS = 1200  # rendered points splatted for the outline at a pose
 TEXTURED_CELL_STD = 4.0  # a rendered cell whose grey values vary less than this (0-255) is flat
 MAX_PIXELS_FEATURE = 200.0  # pixel distances are capped here (a pose far outside the crop)
 _REMAP_COLUMNS = 128  # cv2.remap wants maps under 32767 rows
@@ -60,9 +59,7 @@ FEATURE_NAMES = (
     "depth_change",  # |log(z returned / z start)|
     "rotation_change",  # angle between the start's and the returned rotation, in units of 45 deg
     "edge_support",  # SilhouetteEvidence.support at the returned pose
-    "edge_support_initial",  # the same at the start pose
     "edge_shift_peak",  # edge_support minus its mean with the outline shifted 2 px (up, down, left, right)
-    "edge_depth_peak",  # edge_support minus the better of the outline scaled by 1 +- DEPTH_PROBE_SCALE
     "symmetric",  # 1 for an object with symmetries (the catalog's): its poses count as correct by ADD-S
     # max(textured_share - photo_share, 0): texture the render shows that the image does not (a
     # textured object without photometric support is not there, however still the flow was)
@@ -73,7 +70,7 @@ FEATURE_NAMES = (
 # leaves them out: training starts are 15-45 degrees off, a tracked frame's start is nearly
 # right, and the returned pose's evidence should not depend on where the refinement began.
 START_FEATURES = ("initial_flow_log", "photo_share_initial", "photo_ncc_initial", "photo_share_gain",
-                  "correction_log", "depth_change", "rotation_change", "edge_support_initial")
+                  "correction_log", "depth_change", "rotation_change")
 POSE_FEATURES = tuple(name for name in FEATURE_NAMES if name not in START_FEATURES)
 
 
@@ -117,19 +114,34 @@ class PhotometricEvidence:
         self.target = p.target_crop.astype(np.float32)
         cols, rows = projector.pixels[idx, 0].astype(np.intp), projector.pixels[idx, 1].astype(np.intp)
         render = p.render_rgb[rows, cols].astype(np.float64)
-        self.render_hat = self._unit(render)
+        self._at_start = p.target_crop[rows, cols].astype(np.float64)  # where the start pose puts the pixels
+        self.render_hat, norm = self._unit(render)
+        # each used cell's rendered colour spread (grey-level std over its pixels and channels)
+        self.render_std = norm / np.sqrt(3.0 * np.maximum(self.count, 1)) if self.cells else norm
         self._map = np.zeros((len(idx) + (-len(idx)) % _REMAP_COLUMNS, 2), np.float32)
 
     @property
     def cells(self) -> int:
         return len(self.count)
 
-    def _unit(self, colours: np.ndarray) -> np.ndarray:
-        """(M, 3) centred per cell and channel, unit norm per cell."""
-        sums = np.add.reduceat(colours, self.starts, axis=0) if self.cells else colours[:0]
+    def textured_share(self) -> float:
+        """Share of the used cells whose rendered grey levels vary by more than TEXTURED_CELL_STD."""
+        return float((self.render_std > TEXTURED_CELL_STD).mean()) if self.cells else 0.0
+
+    def _unit(self, colours: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(M, 3) centred per cell and channel, unit norm per cell; and (cells,) the norms."""
+        if not self.cells:
+            return colours, np.zeros(0)
+        sums = np.add.reduceat(colours, self.starts, axis=0)
         centred = colours - np.repeat(sums / self.count[:, None], self.count, axis=0)
-        norm = np.sqrt(np.add.reduceat((centred * centred).sum(axis=1), self.starts)) + 1e-6 if self.cells else sums
-        return centred / np.repeat(norm, self.count)[:, None]
+        norm = np.sqrt(np.add.reduceat((centred * centred).sum(axis=1), self.starts))
+        return centred / np.repeat(norm + 1e-6, self.count)[:, None], norm
+
+    def cell_ncc_at_start(self) -> np.ndarray:
+        """:meth:`cell_ncc` at the start pose, the render's own: the crop's pixels as they are."""
+        if not self.cells:
+            return np.zeros(0)
+        return np.add.reduceat((self._unit(self._at_start)[0] * self.render_hat).sum(axis=1), self.starts)
 
     def cell_ncc(self, pose: np.ndarray) -> np.ndarray:
         """(cells,) NCC per cell at ``pose`` (empty where the render has no usable cell)."""
@@ -141,7 +153,7 @@ class PhotometricEvidence:
         self._map[:m] = uvw[:, :2] / z
         seen = cv2.remap(self.target, self._map.reshape(-1, _REMAP_COLUMNS, 2), None, cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_REPLICATE).reshape(-1, 3)[:m].astype(np.float64)
-        return np.add.reduceat((self._unit(seen) * self.render_hat).sum(axis=1), self.starts)
+        return np.add.reduceat((self._unit(seen)[0] * self.render_hat).sum(axis=1), self.starts)
 
 
 class SilhouetteEvidence:
@@ -161,31 +173,26 @@ class SilhouetteEvidence:
         self.K = p.K_crop
         self.size = p.mask.shape[0]
         self.splat = max(1, int(np.ceil(np.sqrt(step))))  # each kept point stands for `step` pixels
-        grey = p.target_crop.astype(np.float32).mean(axis=2)
-        self.gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3) / 8.0
-        self.gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3) / 8.0
-        self.reference = float(np.percentile(np.hypot(self.gx, self.gy), 90)) + 1.0  # grey levels per px
+        grey = cv2.cvtColor(p.target_crop, cv2.COLOR_RGB2GRAY)
+        self.gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3, scale=1.0 / 8.0)
+        self.gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3, scale=1.0 / 8.0)
+        magnitude = cv2.magnitude(self.gx[::2, ::2], self.gy[::2, ::2]).ravel()  # every fourth pixel is enough
+        k = int(0.9 * (len(magnitude) - 1))
+        self.reference = float(np.partition(magnitude, k)[k]) + 1.0  # grey levels per px: the 90th percentile
 
-    def mask_at(self, pose: np.ndarray, scale: float = 1.0) -> np.ndarray:
-        """(S, S) uint8 the object's image at ``pose``, scaled by ``scale`` about the object
-        origin's image (a depth change of 1 / scale)."""
+    def mask_at(self, pose: np.ndarray) -> np.ndarray:
+        """(S, S) uint8 the object's image at ``pose``."""
         uvw = self.points_h @ (self.K @ pose[:3]).T
         front = uvw[:, 2] > 1e-6
-        uv = uvw[front, :2] / uvw[front, 2:3]
-        if scale != 1.0:
-            centre = self.K @ pose[:3, 3]
-            centre = centre[:2] / max(centre[2], 1e-6)
-            uv = centre + (uv - centre) * scale
-        uv = np.round(uv).astype(np.intp)
+        uv = np.round(uvw[front, :2] / uvw[front, 2:3]).astype(np.intp)
         inside = (uv >= 0).all(axis=1) & (uv < self.size).all(axis=1)
         mask = np.zeros((self.size, self.size), np.uint8)
         mask[uv[inside, 1], uv[inside, 0]] = 1
         kernel = np.ones((2 * self.splat + 1, 2 * self.splat + 1), np.uint8)
         return cv2.morphologyEx(mask, cv2.MORPH_CLOSE, kernel)
 
-    def outline(self, pose: np.ndarray, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(rows, cols, (N, 2) unit outward normals) of the outline at ``pose`` (scaled as in :meth:`mask_at`)."""
-        mask = self.mask_at(pose, scale)
+    def outline(self, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(rows, cols, (N, 2) unit outward normals) of the outline of ``mask`` ((S, S) uint8)."""
         boundary = mask.astype(bool) & ~cv2.erode(mask, np.ones((3, 3), np.uint8)).astype(bool)
         rows, cols = np.nonzero(boundary)
         smooth = cv2.GaussianBlur(mask.astype(np.float32), (5, 5), 1.0)
@@ -194,24 +201,31 @@ class SilhouetteEvidence:
         norm = np.hypot(nx, ny) + 1e-6
         return rows, cols, np.stack([nx / norm, ny / norm], axis=1)
 
-    def support(self, pose: np.ndarray, scale: float = 1.0) -> float:
-        """Mean over the outline of min(|target gradient . normal| / reference, 1); 0 without one."""
-        rows, cols, normals = self.outline(pose, scale)
+    def support(self, outline: tuple[np.ndarray, np.ndarray, np.ndarray],
+                shifts: np.ndarray = np.zeros((1, 2), np.intp)) -> np.ndarray:
+        """(len(shifts),) per (row, column) shift of ``outline``: the mean over it of
+        min(|target gradient . normal| / reference, 1); 0 without an outline."""
+        rows, cols, normals = outline
         if not len(rows):
-            return 0.0
+            return np.zeros(len(shifts))
+        rows = np.clip(rows[None] + shifts[:, :1], 0, self.size - 1)  # (shifts, N)
+        cols = np.clip(cols[None] + shifts[:, 1:], 0, self.size - 1)
         along = np.abs(self.gx[rows, cols] * normals[:, 0] + self.gy[rows, cols] * normals[:, 1])
-        return float(np.minimum(along / self.reference, 1.0).mean())
+        return np.minimum(along / self.reference, 1.0).mean(axis=1)
 
 
-def point_motion_px(points_h: np.ndarray, K: np.ndarray, pose_a: np.ndarray, pose_b: np.ndarray) -> float:
-    """Mean distance (crop px, capped) between where ``pose_a`` and ``pose_b`` project the points."""
-    def project(pose: np.ndarray) -> np.ndarray:
-        uvw = points_h @ (K @ pose[:3]).T
-        return uvw[:, :2] / np.maximum(uvw[:, 2:3], 1e-6)
+def point_motion_px(points_h: np.ndarray, K: np.ndarray, poses: np.ndarray, pairs: list[tuple[int, int]]) -> list[float]:
+    """Per pair (a, b) of ``poses`` ((P, 4, 4)): the mean distance (crop px, capped) between where
+    poses a and b project the points ((N, 4) homogeneous, object frame), all projected at once."""
     if not len(points_h):
-        return 0.0
-    distance = float(np.linalg.norm(project(pose_a) - project(pose_b), axis=1).mean())
-    return min(distance, MAX_PIXELS_FEATURE) if np.isfinite(distance) else MAX_PIXELS_FEATURE
+        return [0.0] * len(pairs)
+    uvw = np.einsum("pij,nj->pni", K @ poses[:, :3], points_h)  # (P, N, 3)
+    uv = uvw[..., :2] / np.maximum(uvw[..., 2:3], 1e-6)
+    out = []
+    for a, b in pairs:
+        distance = float(np.linalg.norm(uv[a] - uv[b], axis=1).mean())
+        out.append(min(distance, MAX_PIXELS_FEATURE) if np.isfinite(distance) else MAX_PIXELS_FEATURE)
+    return out
 
 
 def _share_and_mean(ncc: np.ndarray) -> tuple[float, float]:
@@ -222,18 +236,6 @@ def _share_and_mean(ncc: np.ndarray) -> tuple[float, float]:
 
 def _log_px(value: float) -> float:
     return float(np.log1p(min(value, MAX_PIXELS_FEATURE))) if np.isfinite(value) else float(np.log1p(MAX_PIXELS_FEATURE))
-
-
-def textured_share(p: PreparedObject) -> float:
-    """Share of the rendered cells whose grey values vary by more than TEXTURED_CELL_STD."""
-    projector = p.projector
-    grey = p.render_rgb[projector.pixels[:, 1].astype(np.intp), projector.pixels[:, 0].astype(np.intp)].mean(axis=1)
-    cells = projector.count.size
-    count = np.maximum(projector.count, 1)
-    mean = np.bincount(projector.cell, weights=grey, minlength=cells) / count
-    square = np.bincount(projector.cell, weights=grey * grey, minlength=cells) / count
-    std = np.sqrt(np.maximum(square - mean * mean, 0.0))[projector.count > 0]
-    return float((std > TEXTURED_CELL_STD).mean()) if len(std) else 0.0
 
 
 def score_features(inputs: ScoreInputs) -> np.ndarray:
@@ -249,13 +251,16 @@ def score_features(inputs: ScoreInputs) -> np.ndarray:
     evidence = PhotometricEvidence(p)
     silhouette = SilhouetteEvidence(p)
     photo_share, photo_ncc = _share_and_mean(evidence.cell_ncc(inputs.pose))
-    photo_share_0, photo_ncc_0 = _share_and_mean(evidence.cell_ncc(start))
+    photo_share_0, photo_ncc_0 = _share_and_mean(evidence.cell_ncc_at_start())
     step = max(1, len(projector.points) // MOTION_POINTS)
     points_h = np.concatenate([projector.points[::step], np.ones((len(projector.points[::step]), 1))], axis=1)
-    motion = lambda a, b: point_motion_px(points_h, p.K_crop, a, b)
+    # how far apart: the head's and the returned pose, the head before and after the last step, the start and the returned
+    head_gap, last_step, correction = point_motion_px(
+        points_h, p.K_crop, np.stack([inputs.pose, inputs.head_pose, inputs.previous_head_pose, start]),
+        [(1, 0), (2, 1), (3, 0)])
     ratio = inputs.pose[2, 3] / start[2, 3]
     cells = int(projector.coarse_mask.sum())
-    texture = textured_share(p)
+    texture = evidence.textured_share()
     return np.array([
         float(confirmed.mean()) if len(confirmed) else 0.0,
         float(np.log1p(confirmed.sum())),
@@ -271,30 +276,21 @@ def score_features(inputs: ScoreInputs) -> np.ndarray:
         float(np.log(max(cells, 1))),
         float(p.mask.mean()),
         texture,
-        _log_px(motion(inputs.head_pose, inputs.pose)),
-        _log_px(motion(inputs.previous_head_pose, inputs.head_pose)),
-        _log_px(motion(start, inputs.pose)),
+        _log_px(head_gap),
+        _log_px(last_step),
+        _log_px(correction),
         float(min(abs(np.log(ratio)), 1.0)) if np.isfinite(ratio) and ratio > 0 else 1.0,
         geo.rotation_angle_deg(start[:3, :3], inputs.pose[:3, :3]) / 45.0,
-        *edge_features(silhouette, inputs.pose, start),
+        *edge_features(silhouette, inputs.pose),
         float(inputs.symmetric),
         max(texture - photo_share, 0.0),
     ])
 
 
-def edge_features(silhouette: SilhouetteEvidence, pose: np.ndarray, start: np.ndarray) -> tuple[float, ...]:
-    """(edge_support, edge_support_initial, edge_shift_peak, edge_depth_peak)."""
-    rows, cols, normals = silhouette.outline(pose)
-    if not len(rows):
-        return 0.0, silhouette.support(start), 0.0, 0.0
-    size = silhouette.size
+EDGE_SHIFTS = np.array([[0, 0], [2, 0], [-2, 0], [0, 2], [0, -2]], np.intp)  # the outline as is, then 2 px off
 
-    def along(dr: int, dc: int) -> float:
-        r, c = np.clip(rows + dr, 0, size - 1), np.clip(cols + dc, 0, size - 1)
-        g = np.abs(silhouette.gx[r, c] * normals[:, 0] + silhouette.gy[r, c] * normals[:, 1])
-        return float(np.minimum(g / silhouette.reference, 1.0).mean())
 
-    support = along(0, 0)
-    shifted = np.mean([along(dr, dc) for dr, dc in ((2, 0), (-2, 0), (0, 2), (0, -2))])
-    scaled = max(silhouette.support(pose, 1 + DEPTH_PROBE_SCALE), silhouette.support(pose, 1 - DEPTH_PROBE_SCALE))
-    return support, silhouette.support(start), support - float(shifted), support - scaled
+def edge_features(silhouette: SilhouetteEvidence, pose: np.ndarray) -> tuple[float, float]:
+    """(edge_support, edge_shift_peak)."""
+    support = silhouette.support(silhouette.outline(silhouette.mask_at(pose)), EDGE_SHIFTS)
+    return float(support[0]), float(support[0] - support[1:].mean())
