@@ -54,9 +54,10 @@ class ServerConfig:
     # better than the refined one (docs/api.md, "Never worse").
     never_worse: bool = False
     # A TrackPose frame whose score falls below this is reported lost and keeps the last trusted
-    # pose (docs/api.md, "Tracking a lost object"): for the p_add_0.1d score, a pose right less than
-    # one time in ten; 0 = never lost.
-    track_lost_score: float = 0.1
+    # pose (docs/api.md, "Tracking a lost object"): for the p_add_0.1d score, results below 0.2 were
+    # right 7 % of the time on held-out renders, and a frame without the object scores 0.01-0.12;
+    # 0 = never lost.
+    track_lost_score: float = 0.2
     # Which pose each step reports (service.readout.READOUTS); "" = the model manifest's.  E.g.
     # flow_pnp_visible_aligned on the default model: more accurate, slower (README "Model").
     pose_readout: str = ""

@@ -3,12 +3,17 @@ calibration (docs/api.md, "Score" and "Never worse")."""
 
 from __future__ import annotations
 
+import hashlib
+import json
+import os
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from gmflow.v1 import refiner_pb2 as pb
 from gmflow.v1 import refiner_pb2_grpc as pb_grpc
-from service.calibration import CALIBRATED_KIND
+from service.calibration import CALIBRATED_KIND, CALIBRATION_FILE
 from service.client import camera_message, image_message, pose_array, pose_message
 from service.config import ServerConfig
 from service.scenes import background
@@ -49,7 +54,9 @@ def test_a_missing_object_scores_near_zero(stub, scenes):
 
 
 def test_never_worse_returns_the_initial_pose_exactly_when_it_says_so(stub, scenes):
-    kept = 0
+    """The shipped calibration's guard: a result is the initial pose exactly when initial_kept
+    says so, and otherwise the very pose the unguarded request gets (whichever of the two the
+    scenes give; the guarded server below makes sure the first happens)."""
     for scene in scenes:
         plain = stub.RefinePose(refine_request(scene), timeout=TIMEOUT_S)
         guarded = stub.RefinePose(refine_request(scene, never_worse=True), timeout=TIMEOUT_S)
@@ -57,43 +64,64 @@ def test_never_worse_returns_the_initial_pose_exactly_when_it_says_so(stub, scen
         assert guarded.initial_better == plain.initial_better  # the same judgment, whether acted on or not
         assert guarded.initial_kept == guarded.initial_better
         if guarded.initial_kept:
-            kept += 1
             np.testing.assert_allclose(pose_array(guarded.pose), scene.poses_init[0], atol=1e-9)
-            assert 0.0 <= guarded.score <= 1.0
         else:
             np.testing.assert_array_equal(pose_array(guarded.pose), pose_array(plain.pose))
             assert guarded.score == plain.score
         explicit_off = stub.RefinePose(refine_request(scene, never_worse=False), timeout=TIMEOUT_S)
         np.testing.assert_array_equal(pose_array(explicit_off.pose), pose_array(plain.pose))
-    assert 0 < kept < len(scenes), f"the guard kept {kept} of {len(scenes)} initial poses"
 
 
-def test_never_worse_is_per_object_in_refine_poses(stub, scenes):
-    """The same object three times in one batch: guarded, unset (the server default: off), off."""
-    kept = [s for s in scenes if stub.RefinePose(refine_request(s, never_worse=True), timeout=TIMEOUT_S).initial_kept]
-    scene = kept[0]
+def _guard_always(source: Path, target: Path) -> Path:
+    """The model folder with its calibration's worse head answering 1 for everything: every
+    refinement is judged worse than its start (the sha256 in the manifest updated)."""
+    target.mkdir()
+    for path in source.iterdir():
+        if path.suffix == ".onnx":
+            os.symlink(path, target / path.name)
+    calibration = json.loads((source / CALIBRATION_FILE).read_text())
+    worse = calibration["heads"]["worse"]
+    worse["iso_y"] = [1.0] * len(worse["iso_y"])
+    (target / CALIBRATION_FILE).write_text(json.dumps(calibration))
+    manifest = json.loads((source / "manifest.json").read_text())
+    manifest["sha256"][CALIBRATION_FILE] = hashlib.sha256((target / CALIBRATION_FILE).read_bytes()).hexdigest()
+    (target / "manifest.json").write_text(json.dumps(manifest))
+    return target
+
+
+@pytest.fixture(scope="module")
+def guarded_stub(shipped_model_dir, tmp_path_factory):
+    """A server whose guard judges every start pose better, with --never-worse on by default."""
+    model = _guard_always(shipped_model_dir, tmp_path_factory.mktemp("guard") / "model")
+    with ServerProcess("--never-worse", "true", model=model, workers=1) as proc, proc.channel() as channel:
+        yield pb_grpc.PoseRefinerStub(channel)
+
+
+def test_a_kept_initial_pose_is_returned_exactly_and_flagged(guarded_stub, scenes):
+    assert guarded_stub.GetServerInfo(pb.GetServerInfoRequest(), timeout=TIMEOUT_S).never_worse
+    for scene in scenes[:4]:
+        unset = guarded_stub.RefinePose(refine_request(scene, return_trace=True), timeout=TIMEOUT_S)  # the default: on
+        assert unset.initial_kept and unset.initial_better
+        np.testing.assert_allclose(pose_array(unset.pose), scene.poses_init[0], atol=1e-9)
+        assert len(unset.trace) == unset.iterations_run  # the trace is still the refinement's
+        off = guarded_stub.RefinePose(refine_request(scene, never_worse=False, return_trace=True), timeout=TIMEOUT_S)
+        assert not off.initial_kept and off.initial_better
+        np.testing.assert_array_equal(pose_array(off.pose), pose_array(off.trace[-1]))
+        np.testing.assert_array_equal(pose_array(unset.trace[-1]), pose_array(off.trace[-1]))
+
+
+def test_never_worse_is_per_object_in_refine_poses(guarded_stub, scenes):
+    """The same object three times in one batch: guarded, unset (this server's default: on), off."""
+    scene = scenes[0]
     pose = pose_message(scene.poses_init[0])
     objects = [pb.ObjectPose(object_id=scene.object_ids[0], initial_pose=pose, never_worse=True),
                pb.ObjectPose(object_id=scene.object_ids[0], initial_pose=pose),
                pb.ObjectPose(object_id=scene.object_ids[0], initial_pose=pose, never_worse=False)]
-    response = stub.RefinePoses(pb.RefinePosesRequest(image=image_message(scene.image), camera=camera_message(scene.K),
-                                                      objects=objects), timeout=TIMEOUT_S)
-    assert [r.initial_kept for r in response.results] == [True, False, False]
+    response = guarded_stub.RefinePoses(pb.RefinePosesRequest(image=image_message(scene.image),
+                                                              camera=camera_message(scene.K), objects=objects),
+                                        timeout=TIMEOUT_S)
+    assert [r.initial_kept for r in response.results] == [True, True, False]
     assert all(r.initial_better for r in response.results)
-    np.testing.assert_allclose(pose_array(response.results[0].pose), scene.poses_init[0], atol=1e-9)
-    np.testing.assert_array_equal(pose_array(response.results[1].pose), pose_array(response.results[2].pose))
-
-
-def test_the_never_worse_flag_sets_the_default(shipped_model_dir, scenes):
-    with ServerProcess("--never-worse", "true", model=shipped_model_dir, workers=1) as proc, \
-            proc.channel() as channel:
-        stub = pb_grpc.PoseRefinerStub(channel)
-        assert stub.GetServerInfo(pb.GetServerInfoRequest(), timeout=TIMEOUT_S).never_worse
-        for scene in scenes:
-            unset = stub.RefinePose(refine_request(scene), timeout=TIMEOUT_S)
-            if unset.initial_better:
-                assert unset.initial_kept
-                off = stub.RefinePose(refine_request(scene, never_worse=False), timeout=TIMEOUT_S)
-                assert not off.initial_kept and off.initial_better
-                return
-    pytest.fail("no scene's initial pose was judged better")
+    for r in response.results[:2]:
+        np.testing.assert_allclose(pose_array(r.pose), scene.poses_init[0], atol=1e-9)
+    assert not np.allclose(pose_array(response.results[2].pose), scene.poses_init[0])
