@@ -18,15 +18,21 @@ ones reach 64 %.  What does not need texture is the silhouette, and it fixes the
 - the pose: Newton steps on the sum over lines of (distance of the projected outline point
   along its line - the distribution's mean)^2 / its variance (SRT3D's Gaussian approximation of
   each line's posterior), with Tikhonov regularisation of each step, coarse to fine in the line
-  scale (pixels per line segment).
+  scale (pixels per line segment: 4, 2, 1).  A step is kept only where the outline it gives
+  explains its lines better (the mean log-likelihood ratio of a contour exactly at the outline
+  against none, :meth:`ContourAlignment._state`); else it is retried with more regularisation.
 
-Occlusion: a line whose object side is hidden must not pull.  Three signals, all per line:
-the cells the network's flow confirmed (``service.readout.confirmed_cells``: where a textured
-object has many, an outline point in a rendered but unconfirmed cell is likely hidden), the
-colour models (pixels just inside the outline that look like background rather than object),
-and the line's own profile (no step: the contour evidence is no better than no contour at all).
-Lines flagged are down-weighted; the rest are weighted robustly (Huber) on their normalised
-residual, so a minority of lines that lock onto an occluder's edge does not move the pose.
+Occlusion: a line whose object side is hidden must not pull.  Four signals, all per line: the
+cells the network's flow confirmed (``service.readout.confirmed_cells``: where a textured object
+has many, an outline point in a rendered but unconfirmed cell is likely hidden,
+:class:`VisibilityEvidence`), colour outliers (a line whose inner band shows too few of the
+chromaticities of the object's own render is hidden by something else, :class:`ObjectColours`;
+such lines are also left out of the colour models), the colour models (an inner band that looks
+like background once the outline is near), and the line's own profile (no step: the contour
+evidence is no better than no contour at all).  Lines flagged are dropped or down-weighted; the
+rest are weighted robustly (Huber) on their normalised residual, so a minority of lines that lock
+onto an occluder's edge does not move the pose.  What it changes, by visible fraction, is in
+docs/accuracy.md "Contour alignment" (on held-out training samples: little).
 
 Frames and parameters: poses are 4x4 object-to-camera, ``K_crop`` the crop's intrinsics;
 the update ``x`` is ``service.alignment.perturbed``'s (rotation vector about the object's origin

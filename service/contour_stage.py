@@ -1,13 +1,17 @@
 """The contour stage of a pass: the photometric and the contour alignment in one optimisation.
 
-The stage combines the two image alignments in one optimisation: the photometric alignment
-(``service.alignment``) first, as the shipped readout runs it, then the contour alignment
-(``service.contour``) from its result with the photometric energy's local quadratic model
-(its Gauss-Newton Hessian and gradient there, times ``photometric_weight``) added to the contour
-energy.  Where the object is textured, that model is sharp in rotation and image position and
-the contour mostly adds depth (the object's scale); where it is flat-coloured, the model is
-nearly flat and the silhouette decides.  The weight was chosen on held-out training-split
-samples (``research/probes/contour_probe.py``, docs/accuracy.md "Contour alignment").
+The stage combines the two image alignments: the photometric alignment (``service.alignment``)
+first, as the shipped readout runs it, then the contour alignment (``service.contour``) from its
+result.  Which energy the contour alignment minimises is picked per object by the evidence, the
+cells the flow confirms: where there are at least ``min_confirmed_cells`` (a textured object the
+image shows), the photometric energy's local quadratic model (its Gauss-Newton Hessian and
+gradient at the start, times ``photometric_weight``) joins the contour energy in one
+optimisation, so the texture holds rotation and image position and the silhouette mostly adds
+depth (the object's scale); where there are fewer (a flat-coloured or hidden object), the
+silhouette decides alone: on flat objects the shading gives the photometric cost a confident but
+uninformative minimum, and with it the contour stage refined 23.8 % of 143 held-out flat samples
+to 0.1 d, without it 29.4 % (``research/probes/contour_probe.py``, docs/accuracy.md "Contour
+alignment").
 """
 
 from __future__ import annotations
@@ -27,7 +31,6 @@ if TYPE_CHECKING:
 
 @dataclass(frozen=True)
 class StageConfig:
-    start: str = "aligned"  # the contour alignment starts from the photometric result ("aligned") or the fit ("fit")
     # the photometric model's weight in the contour energy (0: contour alone), for an object with at
     # least min_confirmed_cells confirmed cells (textured, visible) and for one with fewer (a flat one:
     # its shading gives the photometric cost a confident but uninformative minimum)
@@ -42,12 +45,11 @@ class ContourStage:
     def __init__(self, config: StageConfig = StageConfig()) -> None:
         self.config = config
 
-    def refine(self, p: PreparedObject, templates: ContourTemplates, fit: np.ndarray, aligned: np.ndarray,
+    def refine(self, p: PreparedObject, templates: ContourTemplates, start: np.ndarray,
                confirmed: np.ndarray | None) -> np.ndarray:
-        """The pose after the contour stage, from the readout's ``fit`` and its photometric
-        alignment ``aligned`` (4x4 T_co each); ``confirmed`` (C,) the cells the image confirms."""
+        """The pose after the contour stage from ``start`` (4x4 T_co, the photometric alignment's
+        result); ``confirmed`` (C,) the cells the image confirms (None: unknown)."""
         cfg = self.config
-        start = aligned if cfg.start == "aligned" else fit
         cells = None if confirmed is None or confirmed.sum() < cfg.contour.min_confirmed_cells else confirmed
         weight = cfg.photometric_weight if cells is not None else cfg.photometric_weight_unconfirmed
         prior = self.photometric_prior(p, start, cells, weight) if weight > 0 else None

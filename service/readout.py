@@ -259,7 +259,7 @@ class ContourAlignedVisibleFlowPnPReadout(AlignedVisibleFlowPnPReadout):
     def contour(self, p, pose, confirmed):
         if p.contour_templates is None:
             return pose
-        return self.stage.refine(p, p.contour_templates, pose, pose, confirmed)
+        return self.stage.refine(p, p.contour_templates, pose, confirmed)
 
 
 READOUTS = tuple(_REGISTERED)  # every readout's name, in registration order

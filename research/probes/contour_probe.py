@@ -1,0 +1,167 @@
+"""Probe for the contour alignment (``service.contour``): which start, which combination with the
+photometric alignment, which settings, on held-out training-split samples.
+
+After N steps of the service's loop (the head drives it), per sample: the shipped readout's
+fit (``flow_pnp_visible``) and its photometric alignment (``flow_pnp_visible_aligned``), then
+variants of the contour stage from there, scored by ADD(-S)-0.1d recall by visible fraction and
+by appearance (flat-coloured or not: v1 sets from the render's colour spread, v2 sets from
+their ``appearance_class``).  The network runs once per sample (``--cache``), each shape's
+contour templates are built once (``--templates``), so variants rerun in minutes:
+
+``nice -n 19 .venv/bin/python -m research.probes.contour_probe --model models/gmflow-small \
+--data data/contour-flat --cache data/contour-flat-net.npz --templates data/contour-templates --threads 1``
+
+Settings are chosen here, on training-split shards the model never trained on (fresh seeds),
+never on the benchmarks.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import fields, replace
+
+import numpy as np
+from tqdm import tqdm
+
+from model_export.evaluation.objects import GeneratedObjects, ProceduralObjects
+from model_export.evaluation.probes import probe_parser, recall_table
+from model_export.evaluation.refiners import OnnxGMFlow
+from model_export.evaluation.shards import load_benchmark
+from model_export.evaluation.templates import BenchmarkTemplates
+from model_export.textures import APPEARANCE_CLASSES
+from service import geometry as geo
+from service import metrics
+from service.contour import ContourConfig
+from service.contour_stage import ContourStage, StageConfig
+from service.readout import make_readout
+
+FLAT_CHROMA_STD = 0.01  # v1 renders: a flat-coloured object's chromaticity barely varies
+
+
+def network_outputs(args, data) -> dict[str, np.ndarray]:
+    """Per sample after ``--iterations`` steps: the head's pose, the fit, the shipped aligned
+    pose and the confirmed cells (padded, with their count)."""
+    runner = OnnxGMFlow(args.model, args.threads, pose_readout="head")
+    model = runner.model
+    cells = model.spec.input_size // model.spec.flow_stride
+    readout = make_readout("flow_pnp_visible_aligned")
+    n = len(data["diameter"])
+    out = {"head": np.zeros((n, 4, 4)), "fit": np.zeros((n, 4, 4)), "aligned": np.zeros((n, 4, 4)),
+           "confirmed": np.zeros((n, cells * cells), bool), "rendered_cells": np.zeros(n, int)}
+    for start in tqdm(range(0, n, args.batch_size), desc="network"):
+        idx = np.arange(start, min(start + args.batch_size, n))
+        prepared = runner.prepared({k: v[idx] for k, v in data.items() if k != "_shards"})
+        to_nchw = lambda key: np.stack([getattr(p, key) for p in prepared]).transpose(0, 3, 1, 2).astype(np.float32)
+        state = model.encode(to_nchw("target_crop"), to_nchw("render_rgb"),
+                             np.stack([p.render_geometry for p in prepared]).astype(np.float32))
+        flow = np.zeros((len(prepared), 2, cells, cells), dtype=np.float32)
+        poses = [p.target.initial_pose.copy() for p in prepared]
+        for _ in range(args.iterations):
+            step = model.run_step(state, flow)
+            state["hidden"] = step["hidden_out"]
+            for i, p in enumerate(prepared):
+                poses[i] = geo.apply_pose_update(poses[i], step["rot6d"][i], step["trans_update"][i], p.K_crop)
+                flow[i] = p.projector.coarse_flow(poses[i]).transpose(2, 0, 1)
+        for j, i in enumerate(idx):
+            p = prepared[j]
+            reading = readout.read(p, step["flow_inter"][j], poses[j], args.iterations, True)
+            out["head"][i], out["fit"][i] = poses[j], reading.pose
+            out["aligned"][i] = readout.align(p, reading.pose, reading.confirmed)
+            out["confirmed"][i, :len(reading.confirmed)] = reading.confirmed
+            out["rendered_cells"][i] = len(reading.confirmed)
+    return out
+
+
+def appearance_groups(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    if "appearance_class" in data:
+        cls = data["appearance_class"].astype(int)
+        return {name: cls == c for c, name in enumerate(APPEARANCE_CLASSES)}
+    flat = np.zeros(len(data["diameter"]), bool)
+    for i, (rgb, depth) in enumerate(zip(data["source"], data["source_depth"])):
+        colours = rgb[depth > 0].astype(np.float64) + 1.0
+        chroma = colours / colours.sum(axis=1, keepdims=True)
+        flat[i] = chroma.std(axis=0).max() < FLAT_CHROMA_STD
+    return {"flat": flat, "textured": ~flat}
+
+
+def parse_variants(specs: list[str]) -> dict[str, StageConfig]:
+    """``name:key=value,key=value`` -> StageConfig (keys of StageConfig or ContourConfig)."""
+    stage_keys = {f.name for f in fields(StageConfig)}
+    out = {}
+    for spec in specs:
+        name, _, body = spec.partition(":")
+        stage, contour = {}, {}
+        for item in filter(None, body.split(",")):
+            key, _, value = item.partition("=")
+            try:
+                parsed = json.loads(value)
+            except json.JSONDecodeError:  # a bare word: a string
+                parsed = value
+            if isinstance(parsed, list):
+                parsed = tuple(parsed)
+            (stage if key in stage_keys else contour)[key] = parsed
+        out[name] = replace(StageConfig(**stage), contour=replace(ContourConfig(), **contour))
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = probe_parser(__doc__)
+    parser.add_argument("--cache", required=True, help="network outputs (.npz): written if missing, else read")
+    parser.add_argument("--templates", required=True, help="folder of per-shape template files")
+    parser.add_argument("--subdivisions", type=int, default=2)
+    parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument("--variant", action="append", default=[],
+                        help="name:key=value,... (StageConfig / ContourConfig fields); repeatable")
+    args = parser.parse_args(argv)
+
+    data = load_benchmark(args.data, args.limit)
+    if os.path.exists(args.cache):
+        cache = dict(np.load(args.cache))
+    else:
+        cache = network_outputs(args, data)
+        np.savez(args.cache, **cache)
+    objects = GeneratedObjects() if "generator" in data else ProceduralObjects()
+    store = BenchmarkTemplates(objects, args.templates, max_objects=8, subdivisions=args.subdivisions)
+    runner = OnnxGMFlow(args.model, 1, pose_readout="head")
+    variants = parse_variants(args.variant or ["contour:"])
+    n = len(data["diameter"])
+    names = ["head", "fit", "aligned (shipped)"] + list(variants)
+    correct = {v: np.zeros(n, bool) for v in names}
+    seconds = {v: [] for v in variants}
+    symmetric = data["symmetric"].astype(bool) if "symmetric" in data else np.zeros(n, bool)
+    for start in tqdm(range(0, n, args.batch_size), desc="variants"):
+        idx = np.arange(start, min(start + args.batch_size, n))
+        batch = {k: v[idx] for k, v in data.items() if k != "_shards"}
+        for j, (i, p) in enumerate(zip(idx, runner.prepared(batch))):
+            gt, pts = batch["pose_gt"][j].astype(np.float64), batch["points"][j].astype(np.float64)
+            templates = store.get(int(batch["shape_seed"][j]))
+            confirmed = cache["confirmed"][i, :cache["rendered_cells"][i]]
+            poses = {"head": cache["head"][i], "fit": cache["fit"][i], "aligned (shipped)": cache["aligned"][i]}
+            for name, stage_cfg in variants.items():
+                started = time.perf_counter()
+                poses[name] = ContourStage(stage_cfg).refine(p, templates, cache["aligned"][i], confirmed)
+                seconds[name].append(time.perf_counter() - started)
+            for v in names:
+                correct[v][i] = metrics.add_or_adds(poses[v], gt, pts, bool(symmetric[i])) < 0.1 * batch["diameter"][j]
+    print(f"{args.data}, {n} samples, N = {args.iterations}, templates: icosphere subdivisions {args.subdivisions}"
+          + (f", built in {np.median(store.build_seconds):.2f} s per shape (median)" if store.build_seconds else ""))
+    for name, cfg in variants.items():
+        print(f"  {name}: {cfg}")
+    print("ADD(-S)-0.1d recall (%) by visible fraction")
+    print("\n".join(recall_table(correct, data["visib_fract"], 26)))
+    print("by appearance")
+    groups = appearance_groups(data)
+    print(f"{'':26s}" + "".join(f"{g:>14s}" for g in groups))
+    print(f"{'samples':26s}" + "".join(f"{int(m.sum()):14d}" for m in groups.values()))
+    for v in names:
+        print(f"{v:26s}" + "".join(f"{100 * correct[v][m].mean():14.1f}" if m.any() else f"{'-':>14s}"
+                                   for m in groups.values()))
+    for name, s in seconds.items():
+        print(f"{name}: contour stage per object (this process) median {1e3 * np.median(s):.1f} ms, "
+              f"p90 {1e3 * np.percentile(s, 90):.1f} ms")
+
+
+if __name__ == "__main__":
+    main()
