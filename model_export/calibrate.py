@@ -48,11 +48,11 @@ from model_export.evaluation.report import VISIBILITY_BINS, WORSE_MARGIN_D, auro
 from model_export.textures import APPEARANCE_CLASSES
 from model_export.evaluation.shards import load_benchmark
 from service import metrics
-from service.calibration import (CALIBRATED_KIND, CALIBRATION_FILE, HEADS, Assessment,
-                                 CalibratedScorer, ConsistencyScorer, LogisticHead, ScoreCalibration, Scorer)
+from service.calibration import (CALIBRATED_KIND, CALIBRATION_FILE, CONSISTENCY_KIND, HEADS, Assessment,
+                                 CalibratedScorer, LogisticHead, ScoreCalibration, Scorer)
 from service.model import OnnxRefinerModel
 from service.pipeline import RefinementLoop, RefineTarget, prepare_rendered
-from service.score_features import FEATURE_NAMES, POSE_FEATURES, ScoreInputs
+from service.score_features import FEATURE_NAMES, POSE_FEATURES, ScoreInputs, score_features
 
 FOLDS = 5
 KNOT_QUANTILES = (0.25, 0.5, 0.75)
@@ -64,16 +64,17 @@ NOISE = -1  # a decoy's target crop: uniform noise instead of a sample's
 HEAD_FEATURES = {"correct": POSE_FEATURES, "initial_correct": FEATURE_NAMES, "worse": FEATURE_NAMES}
 
 
-class RecordingScorer(ConsistencyScorer):
-    """The former scorer, keeping every assessment's features (in call order)."""
+class RecordingScorer(Scorer):
+    """The former score, and every assessment's score features kept (in call order)."""
+
+    kind = CONSISTENCY_KIND
 
     def __init__(self) -> None:
         self.features: list[np.ndarray] = []
 
     def assess(self, inputs: ScoreInputs) -> Assessment:
-        verdict = super().assess(inputs)
-        self.features.append(verdict.features)
-        return verdict
+        self.features.append(score_features(inputs))
+        return Assessment(inputs.consistency_score, False, inputs.initial_consistency_score, self.features[-1])
 
 
 # ----------------------------------------------------------------------------- features

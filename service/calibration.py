@@ -16,8 +16,9 @@ Two kinds of score, reported as ``ServerInfo.score_kind``:
   never-worse judgment compares the two poses by the image evidence alone: the start pose is
   judged better where more rendered cells correlate with the target there than at the
   refined pose (``score_features.PhotometricEvidence``).  A weaker judgment than the fitted
-  one: on the default model's training-split features it kept 16 % of the start poses and cut
-  the worse results from 40 to 32 % at one point of ADD-0.1d recall (docs/api.md).
+  one: on the default model's 800 held-out training-split renders it kept 17 % of the start
+  poses and cut the worse results from 42 to 33 % at 0.6 points of ADD-0.1d recall, where the
+  fitted head reaches 25 % (docs/api.md).  The start pose's score is then its former score.
 
 Validation happens when the model loads: a malformed file is a :class:`ModelError`, which
 keeps the server from serving (it exits non-zero with the reason in the log), as a graph
@@ -35,7 +36,8 @@ from pathlib import Path
 import numpy as np
 
 from service.errors import ModelError
-from service.score_features import FEATURE_NAMES, ScoreInputs, score_features
+from service.readout import VISIBLE_NCC_THRESHOLD
+from service.score_features import FEATURE_NAMES, PhotometricEvidence, ScoreInputs, score_features
 
 log = logging.getLogger(__name__)
 
@@ -67,14 +69,17 @@ class Scorer:
 
 
 class ConsistencyScorer(Scorer):
-    """The former score; the never-worse judgment by the photometric evidence at both poses."""
+    """The former score; the never-worse judgment by the photometric evidence at both poses
+    (only that: none of the calibrated score's other features)."""
 
     kind = CONSISTENCY_KIND
 
     def assess(self, inputs: ScoreInputs) -> Assessment:
-        features = score_features(inputs)
-        gain = features[FEATURE_NAMES.index("photo_share_gain")]
-        return Assessment(inputs.consistency_score, bool(gain < -CONSISTENCY_NEVER_WORSE_MARGIN), 0.0, features)
+        evidence = PhotometricEvidence(inputs.prepared)
+        share = lambda ncc: float((ncc > VISIBLE_NCC_THRESHOLD).mean()) if len(ncc) else 0.0
+        gain = share(evidence.cell_ncc(inputs.pose)) - share(evidence.cell_ncc_at_start())
+        return Assessment(inputs.consistency_score, gain < -CONSISTENCY_NEVER_WORSE_MARGIN,
+                          inputs.initial_consistency_score)
 
 
 @dataclass(frozen=True)

@@ -424,8 +424,10 @@ def score_inputs(p: PreparedObject, pose: np.ndarray, head_pose: np.ndarray, bef
     if pose_flow is None:
         pose_flow = p.projector.coarse_flow(pose)
     score, consistency = confirmed_score(flow_inter, pose_flow, p.projector, confirmed)
+    # the start pose induces no flow on its own render: its former score, should the guard return it
+    initial_score, _ = confirmed_score(flow_inter, np.zeros_like(pose_flow), p.projector, confirmed)
     return ScoreInputs(p, pose, head_pose, before_last, flow_inter, confirmed, pose_flow, consistency, score,
-                       p.target.symmetric)
+                       p.target.symmetric, initial_score)
 
 
 def object_score(p: PreparedObject, pose: np.ndarray, flow_inter: np.ndarray, confirmed: np.ndarray | None = None,

@@ -88,6 +88,7 @@ class ScoreInputs:
     consistency_px: float  # the former score's consistency (service.pipeline.confirmed_score)
     consistency_score: float  # the former score
     symmetric: bool = False  # the object has symmetries (RefineTarget.symmetric)
+    initial_consistency_score: float = 0.0  # the former score of the start pose (its flow is zero)
 
 
 class PhotometricEvidence:
