@@ -35,7 +35,7 @@ Everything is a function of ``(split seed, shard index, sample index)``.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Hashable, Sequence
+from typing import Hashable, NamedTuple, Sequence
 
 import cv2
 import numpy as np
@@ -46,7 +46,7 @@ from model_export.families import SHAPE_FAMILIES, FamilyShape, make_family_shape
 from model_export.sampling import encode_scene_depth, random_rotation, sample_initial_pose
 from model_export.shapes import sample_surface_points
 from model_export.textures import APPEARANCE_CLASSES, Appearance, photo_background, sample_appearance
-from service.geometry import compute_crop, make_pose, warp_to_crop
+from service.geometry import Crop, compute_crop, make_pose, warp_to_crop
 from service.rendering import FIXED_LIGHTING, Renderer, SceneItem, import_pyrender, make_program_cache
 
 NUM_POINTS = 1000  # model points per sample for the point-matching loss (as v1)
@@ -56,6 +56,7 @@ BENCHMARK_OBJECT_SEED_OFFSET = 2**40  # object seeds >= this are benchmark objec
 GENERATOR_VERSION = 2  # stored per sample as ``generator``: evaluation rebuilds objects with it
 IMAGE_SIZES = ((640, 480), (1280, 720))
 MAX_PLACEMENT_ATTEMPTS = 100
+MAX_OBJECT_DRAWS = 5  # objects tried per sample before the sample fails
 # what a v2 sample stores beyond v1's keys (model_export.synth.SHARD_KEYS)
 V2_KEYS = ("symmetries", "symmetric", "appearance_class", "family", "generator")
 POOL_SIZE = 24  # distractor objects and background textures per shard, reused across its samples
@@ -435,6 +436,19 @@ def render_window(K: np.ndarray, crop, vertices: np.ndarray, pose_gt: np.ndarray
 # ----------------------------------------------------------------------------- samples
 
 
+class VisibleView(NamedTuple):
+    """One arrangement in which the object is visible enough: what a sample is made from."""
+
+    key: str  # the object's mesh key in the renderers' caches
+    pose_gt: np.ndarray  # (4, 4) object -> camera
+    pose_init: np.ndarray  # (4, 4) the perturbed start
+    crop: Crop  # around the initial pose
+    window: Window  # the part of the camera image that was rendered
+    rgb: np.ndarray  # (h, w, 3) the window's scene render, before the background photo and sensor
+    depth: np.ndarray  # (h, w) metres, 0 where nothing was drawn
+    visib_fract: float
+
+
 class V2SampleGenerator:
     """Renders v2 samples; owns GL contexts, so one generator per process.
 
@@ -481,33 +495,18 @@ class V2SampleGenerator:
         width, height = self.image_size or IMAGE_SIZES[int(rng.random() < cfg.large_image_share)]
         K = self.camera(rng, width, height)
         up = self.up_direction(rng)
-        key = f"v2-{obj.seed}"
-        for _attempt in range(MAX_PLACEMENT_ATTEMPTS):
-            placement = self.place(rng, obj, K, width, height, up)
-            if placement is None:
-                continue
-            pose_gt, items, lights, ambient = placement
-            pose_init = sample_initial_pose(pose_gt, rng, cfg)
-            crop = compute_crop(K, pose_init, obj.points, cfg.crop_size, scale=float(rng.uniform(*cfg.crop_scale)))
-            window = (Window(np.eye(3), width, height) if full_image
-                      else render_window(K, crop, obj.shape.vertices, pose_gt, width, height))
-            if window is None:
-                continue
-            K_win = window.affine @ K
-            shape_only = SceneItem(key, obj.geometry, pose_gt)
-            obj_only = self.depth_renderer.render([shape_only], K_win, window.width, window.height, depth_only=True)
-            if not obj_only.mask.any():
-                continue
-            rgb, depth = self.scene_renderer.render(items, lights, ambient, K_win, window.width, window.height)
-            # the object's own surface where the scene's nearest surface is the object (1 mm:
-            # the support plane touches a standing object's lowest point)
-            visible = obj_only.mask & (np.abs(depth - obj_only.depth) < 1e-3)
-            total = self._full_projection_area(shape_only, obj.shape.vertices, K)
-            visib_fract = min(1.0, float(visible.sum()) / window.scale**2 / max(total, 1.0))
-            if visib_fract >= cfg.min_visible:
+        for _draw in range(MAX_OBJECT_DRAWS):
+            view = self._visible_view(rng, obj, K, width, height, up, full_image)
+            if view is not None:
                 break
+            # this object cannot be shown visible enough here (a large one among the occluder-dense
+            # split's occluders, say): draw another rather than stop the shard; samples whose first
+            # object fits are unchanged by this
+            obj = make_generated_object(offset + int(rng.integers(0, 2**40)))
         else:
-            raise RuntimeError(f"could not place a sufficiently visible object in {MAX_PLACEMENT_ATTEMPTS} attempts")
+            raise RuntimeError(f"could not place a sufficiently visible object: {MAX_OBJECT_DRAWS} objects, "
+                               f"{MAX_PLACEMENT_ATTEMPTS} arrangements each")
+        key, pose_gt, pose_init, crop, window, rgb, depth, visib_fract = view  # a VisibleView
         if not (depth > 0).all():  # where no geometry was drawn: a photo
             background = photo_background(rng, window.width, window.height, cfg.held_out)
             rgb = np.where((depth > 0)[..., None], rgb, background)
@@ -539,6 +538,38 @@ class V2SampleGenerator:
             sample["image"] = image
             sample["scene_depth"] = encode_scene_depth(depth)
         return sample
+
+    def _visible_view(self, rng: np.random.Generator, obj: GeneratedObject, K: np.ndarray, width: int, height: int,
+                      up: np.ndarray, full_image: bool) -> VisibleView | None:
+        """Arrange the scene until the object is at least ``min_visible`` visible; None after
+        ``MAX_PLACEMENT_ATTEMPTS`` arrangements."""
+        cfg = self.cfg
+        key = f"v2-{obj.seed}"
+        for _attempt in range(MAX_PLACEMENT_ATTEMPTS):
+            placement = self.place(rng, obj, K, width, height, up)
+            if placement is None:
+                continue
+            pose_gt, items, lights, ambient = placement
+            pose_init = sample_initial_pose(pose_gt, rng, cfg)
+            crop = compute_crop(K, pose_init, obj.points, cfg.crop_size, scale=float(rng.uniform(*cfg.crop_scale)))
+            window = (Window(np.eye(3), width, height) if full_image
+                      else render_window(K, crop, obj.shape.vertices, pose_gt, width, height))
+            if window is None:
+                continue
+            K_win = window.affine @ K
+            shape_only = SceneItem(key, obj.geometry, pose_gt)
+            obj_only = self.depth_renderer.render([shape_only], K_win, window.width, window.height, depth_only=True)
+            if not obj_only.mask.any():
+                continue
+            rgb, depth = self.scene_renderer.render(items, lights, ambient, K_win, window.width, window.height)
+            # the object's own surface where the scene's nearest surface is the object (1 mm:
+            # the support plane touches a standing object's lowest point)
+            visible = obj_only.mask & (np.abs(depth - obj_only.depth) < 1e-3)
+            total = self._full_projection_area(shape_only, obj.shape.vertices, K)
+            visib_fract = min(1.0, float(visible.sum()) / window.scale**2 / max(total, 1.0))
+            if visib_fract >= cfg.min_visible:
+                return VisibleView(key, pose_gt, pose_init, crop, window, rgb, depth, visib_fract)
+        return None
 
     def camera(self, rng: np.random.Generator, width: int, height: int) -> np.ndarray:
         cfg = self.cfg

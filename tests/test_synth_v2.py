@@ -58,6 +58,27 @@ def test_a_sample_has_every_key_and_sane_values(generator):
     assert 0.04 * 0.99 <= float(s["diameter"]) <= 0.35 * 1.01
 
 
+def test_an_object_that_cannot_be_shown_visible_enough_is_replaced_by_another(generator, monkeypatch):
+    """A sample whose first object finds no arrangement visible enough (it happened on the
+    occluder-dense split) draws another object instead of failing the whole shard."""
+    tried = []
+    arrange = generator._visible_view
+
+    def first_object_never_fits(rng, obj, *args):
+        tried.append(obj.seed)
+        return None if len(tried) == 1 else arrange(rng, obj, *args)
+
+    monkeypatch.setattr(generator, "_visible_view", first_object_never_fits)
+    s = generator.generate(np.random.default_rng([11, 0, 0]))
+    assert len(tried) == 2 and tried[0] != tried[1]
+    assert int(s["shape_seed"]) == tried[1]
+    assert float(s["visib_fract"]) >= V2Config().min_visible
+
+    monkeypatch.setattr(generator, "_visible_view", lambda *args: None)
+    with pytest.raises(RuntimeError, match="sufficiently visible"):
+        generator.generate(np.random.default_rng([11, 0, 0]))
+
+
 def test_the_camera_reaches_its_ranges(generator):
     rng = np.random.default_rng(3)
     Ks = np.array([generator.camera(rng, 640, 480) for _ in range(400)])
