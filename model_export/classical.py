@@ -32,11 +32,11 @@ class ShardClassicalRefiner:
     def __init__(self, config: ClassicalConfig | None = None, max_meshes: int = 64, objects: Any = None) -> None:
         self.config = config or ClassicalConfig()
         self.max_meshes = max_meshes
-        self._refiner: ClassicalRefiner | None = None
-        self._shapes: ShapeCache | None = None
         # the benchmark's object source (``mesh(id)``: generator-v2 objects, a BOP models folder);
         # None = v1 shapes rebuilt from their seed
         self.objects = objects
+        self._refiner: ClassicalRefiner | None = None
+        self._shapes: ShapeCache | None = None
         self._images = ShardArrays("the classical baseline")
 
     def attach(self, data: dict[str, np.ndarray]) -> None:
@@ -64,10 +64,10 @@ class ShardClassicalRefiner:
         return self._refiner
 
     def _mesh(self, shape_seed: int) -> Any:
-        if self._shapes is None:
-            self._shapes = ShapeCache(self.max_meshes)
         if self.objects is not None:
             return self.objects.mesh(shape_seed)
+        if self._shapes is None:
+            self._shapes = ShapeCache(self.max_meshes)
         return self._shapes.get(shape_seed)
 
     def close(self) -> None:
