@@ -50,41 +50,19 @@ import sys
 
 from model_export.evaluation.config import EvalConfig
 from model_export.evaluation.report import evaluate, markdown
-from service.readout import READOUTS
+from service import settings
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    defaults = EvalConfig()
-    parser.add_argument("--data", default=defaults.data, help="benchmark shard folder (synth-v1)")
-    parser.add_argument("--model", default=defaults.model, help="exported model folder")
-    parser.add_argument("--method", choices=["gmflow", "classical", "init"], default=defaults.method)
-    parser.add_argument("--backend", choices=["onnx", "torch"], default=defaults.backend)
-    parser.add_argument("--checkpoint", default="", help="torch backend (default <model>/checkpoint.pt)")
-    parser.add_argument("--iterations", default="1,2,4,8", help="comma-separated N to report")
-    parser.add_argument("--default-iterations", type=int, default=defaults.default_iterations)
-    parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
-    parser.add_argument("--limit", type=int, default=0, help="first N samples only (0 = all)")
-    parser.add_argument("--threads", type=int, default=defaults.threads)
-    parser.add_argument("--out", default="", help="report folder (default <model>/eval-<data>)")
-    parser.add_argument("--name", default="")
-    parser.add_argument("--meshes", default="", help="BOP sets: the dataset's models folder (for VSD)")
-    parser.add_argument("--passes", type=int, default=1,
-                        help="render-and-refine passes of --default-iterations steps (gmflow/onnx; needs full images)")
-    parser.add_argument("--polish", type=int, default=0,
-                        help="classical polish iterations after the last pass (gmflow/onnx; needs full images)")
-    parser.add_argument("--pose-readout", choices=READOUTS, default=None,
-                        help="which pose each step reports (gmflow/onnx; default: the model manifest's pose_readout)")
-    parser.add_argument("--never-worse", action="store_true",
-                        help="the service's never-worse guard on the default N's pose (gmflow/onnx): the initial pose "
-                             "where it is judged better; the report adds the share kept")
+    settings.add_arguments(parser, EvalConfig)
     args = parser.parse_args(argv)
-    cfg = EvalConfig(data=args.data, model=args.model, method=args.method, backend=args.backend,
-                     checkpoint=args.checkpoint, iterations=tuple(int(x) for x in args.iterations.split(",")),
-                     default_iterations=args.default_iterations, batch_size=args.batch_size, limit=args.limit,
-                     threads=args.threads, out=args.out, name=args.name, meshes=args.meshes, passes=args.passes,
-                     polish=args.polish, pose_readout=args.pose_readout or "", never_worse=args.never_worse)
+    cfg = settings.from_arguments(EvalConfig, args)
+    try:
+        settings.check_bounds(cfg)
+    except ValueError as exc:
+        parser.error(str(exc))
     report = evaluate(cfg, command="python -m model_export.evaluate " + " ".join(argv if argv is not None else sys.argv[1:]))
     print(markdown(report))
     print(f"wrote {report['out']}")

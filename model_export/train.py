@@ -27,7 +27,7 @@ from tqdm import tqdm
 from model_export.data import ShardDataset, augment_target
 from model_export.losses import sequence_loss
 from model_export.network import VARIANTS, GMFlow, GMFlowConfig, build_model
-from service.config import parse_bool
+from service import settings
 
 
 @dataclass
@@ -324,16 +324,8 @@ def train(tc: TrainConfig) -> Path:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description="Train GMFlow on synthetic (or BOP-converted) shards.")
-    defaults = TrainConfig()
-    for name, value in asdict(defaults).items():
-        if name == "extra" or isinstance(value, tuple):
-            continue
-        flag = "--" + name.replace("_", "-")
-        # a misspelt boolean ("--bf16 flase") is refused, not read as false
-        kind = parse_bool if isinstance(value, bool) else type(value)
-        parser.add_argument(flag, type=kind, default=value, help=f"default: {value!r}")
-    args = parser.parse_args(argv)
-    tc = TrainConfig(**vars(args))
+    settings.add_arguments(parser, TrainConfig)  # a misspelt boolean ("--bf16 flase") is refused, not read as false
+    tc = settings.from_arguments(TrainConfig, parser.parse_args(argv))
     print(f"training -> {train(tc)}")
 
 

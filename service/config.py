@@ -1,17 +1,27 @@
 """Server configuration: one dataclass, filled from defaults < environment < command line.
 
-Every field ``foo_bar`` is settable as ``GMFLOW_FOO_BAR`` and ``--foo-bar``.  The defaults run
-the shipped model on the demo objects.
+Every setting is defined once, here: its default, help, bounds and the ``ServerInfo`` field that
+reports it.  Every field ``foo_bar`` is settable as ``GMFLOW_FOO_BAR`` and ``--foo-bar``
+(:mod:`service.settings`); :meth:`ServerConfig.validate` checks the bounds and how settings
+relate; the servicer reads its limits from the effective config and ``GetServerInfo`` reports
+it.  The defaults run the shipped model on the demo objects.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
+from typing import Any, Mapping
+
+from service import settings
+from service.settings import parse_bool, setting
+
+__all__ = ["ENV_PREFIX", "REPO_ROOT", "ServerConfig", "add_arguments", "config_from", "parse_bool"]
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
+ENV_PREFIX = "GMFLOW_"
 
 
 def _default_path(relative: str) -> str:
@@ -23,97 +33,121 @@ def _default_path(relative: str) -> str:
 
 @dataclass
 class ServerConfig:
-    host: str = "0.0.0.0"
-    port: int = 50051  # 0 = pick a free port (tests)
-    model: str = field(default_factory=lambda: _default_path("models/gmflow-small"))
-    objects: str = field(default_factory=lambda: _default_path("objects/demo"))
-    metrics_port: int = 9090  # Prometheus /metrics; -1 = off, 0 = pick a free port
-    # grpc.health.v1 alone, plaintext, on its own port, threads and RPC limit, for liveness
-    # probes: on the main port health checks count against the same concurrent-RPC backstop as
-    # the traffic and are refused with it under a flood.  -1 = off, 0 = pick a free port.
-    health_port: int = 50052
-    workers: int = 2  # requests computed concurrently (one renderer + ORT run each)
-    queue_size: int = 8  # admitted requests waiting for a worker; beyond: RESOURCE_EXHAUSTED
-    # TrackPose streams open at once; beyond: RESOURCE_EXHAUSTED.  Each open stream holds an RPC
-    # thread, so the bound keeps threads free for unary calls and health checks.
-    max_streams: int = 16
-    default_iterations: int = 0  # 0 = the model manifest's default
-    max_iterations: int = 16
-    # TrackPose's default when TrackStart.iterations is 0.  Each frame starts from the previous
-    # result, so a frame's residual error carries into the next: tracking pays for more steps.
-    track_iterations: int = 8
-    # Render-and-refine passes when a request leaves `passes` 0.  1 is the paper's one render
-    # per request; each more pass re-renders at the refined pose (see README: accuracy vs latency).
-    default_passes: int = 1
-    max_passes: int = 4
-    # Classical polish iterations after the last pass when a request leaves polish_iterations
-    # unset (0 = off): DIS flow + PnP at 256 px, sharper depth on well-visible objects (README).
-    default_polish_iterations: int = 0
-    max_polish_iterations: int = 3
-    # A request that leaves never_worse unset gets this: return the initial pose where it is judged
-    # better than the refined one (docs/api.md, "Never worse").
-    never_worse: bool = False
-    # A TrackPose frame whose score falls below this is reported lost and keeps the last trusted
-    # pose (docs/api.md, "Tracking a lost object"): for the p_add_0.1d score, results below 0.2 were
-    # right 7 % of the time on held-out renders, and a frame without the object scores 0.01-0.12;
-    # 0 = never lost.
-    track_lost_score: float = 0.2
-    # Which pose each step reports (service.readout.READOUTS); "" = the model manifest's.  E.g.
-    # flow_pnp_visible_aligned on the default model: more accurate, slower (README "Model").
-    pose_readout: str = ""
-    # HTTP/2 keepalive: the server pings a connection idle this long and closes it when the
-    # ping is not answered within keepalive_timeout_s.  That is how a peer that vanished
-    # without closing its TCP connection (power cut, cable pulled) gives back its open
-    # TrackPose stream; 0 = off.
-    keepalive_s: float = 60.0
-    keepalive_timeout_s: float = 20.0
-    max_message_mb: int = 16  # gRPC receive limit; bigger messages are refused before decoding
-    max_image_pixels: int = 4096 * 4096
-    max_objects_per_request: int = 16
-    ort_threads: int = 2  # onnxruntime intra-op threads
-    ort_providers: str = "CPUExecutionProvider"  # comma-separated, in priority order
-    mesh_cache_mb: int = 512
-    grace_s: float = 10.0  # SIGTERM: in-flight calls get this long to finish
-    log_level: str = "INFO"
-    log_json: bool = False
-    tls_cert: str = ""  # PEM; with tls_key, the server speaks TLS
-    tls_key: str = ""
-    tls_client_ca: str = ""  # PEM; when set, clients must present a certificate it signed (mTLS)
-    warmup: bool = True
+    host: str = setting("0.0.0.0", help="address to listen on")
+    port: int = setting(50051, help="gRPC port; 0 = pick a free port (tests)", minimum=0, maximum=65535)
+    model: str = setting(default_factory=lambda: _default_path("models/gmflow-small"), help="exported model folder")
+    objects: str = setting(default_factory=lambda: _default_path("objects/demo"),
+                           help="objects folder (meshes and objects.json) or a BOP models folder")
+    metrics_port: int = setting(9090, help="Prometheus /metrics port; -1 = off, 0 = pick a free port",
+                                minimum=-1, maximum=65535)
+    # On the main port health checks count against the same concurrent-RPC backstop as the
+    # traffic and are refused with it under a flood: liveness probes get their own port.
+    health_port: int = setting(50052, help="grpc.health.v1 alone, plaintext, with its own threads, for liveness "
+                                           "probes; -1 = off, 0 = pick a free port", minimum=-1, maximum=65535)
+    workers: int = setting(2, help="requests computed concurrently (one renderer and ORT run each)", minimum=1)
+    queue_size: int = setting(8, help="admitted requests waiting for a worker; beyond: RESOURCE_EXHAUSTED", minimum=0)
+    # Each open stream holds an RPC thread: the bound keeps threads free for unary calls and health checks.
+    max_streams: int = setting(16, help="TrackPose streams open at once (0: TrackPose refused); beyond: "
+                                        "RESOURCE_EXHAUSTED", minimum=0, server_info="max_streams")
+    default_iterations: int = setting(0, help="iterations when a request leaves them 0; 0 = the model manifest's",
+                                      minimum=0, server_info="default_iterations")
+    max_iterations: int = setting(16, help="most iterations a request may ask for", minimum=1,
+                                  server_info="max_iterations")
+    # Each frame starts from the previous result, so a frame's residual error carries into the
+    # next: tracking pays for more steps.
+    track_iterations: int = setting(8, help="TrackPose's iterations per frame when TrackStart leaves them 0 "
+                                            "(capped by --max-iterations)", minimum=0,
+                                    server_info="default_track_iterations")
+    # 1 is the paper's one render per request; each more pass re-renders at the refined pose.
+    default_passes: int = setting(1, help="render-and-refine passes when a request leaves passes 0",
+                                  minimum=1, server_info="default_passes")
+    max_passes: int = setting(4, help="most passes a request may ask for", minimum=1, server_info="max_passes")
+    default_polish_iterations: int = setting(
+        0, help="classical polish iterations (DIS flow + PnP at 256 px) when a request leaves polish_iterations "
+                "unset; 0 = off", minimum=0, server_info="default_polish_iterations")
+    max_polish_iterations: int = setting(3, help="most polish iterations a request may ask for", minimum=0,
+                                         server_info="max_polish_iterations")
+    never_worse: bool = setting(False, help="a request's never_worse when it leaves it unset: return the initial "
+                                            "pose where it is judged better (docs/api.md, Never worse)",
+                                server_info="never_worse")
+    # For the p_add_0.1d score, results below 0.2 were right 7 % of the time on held-out renders,
+    # and a frame without the object scores 0.01-0.12 (docs/api.md, "Tracking a lost object").
+    track_lost_score: float = setting(0.2, help="a TrackPose frame scoring below this is lost and keeps the last "
+                                                "trusted pose; 0 = never lost", minimum=0.0, maximum=1.0,
+                                      server_info="track_lost_score")
+    pose_readout: str = setting("", help="which pose each step reports (service.readout.READOUTS); "
+                                         "empty = the model manifest's", server_info="pose_readout")
+    # How a peer that vanished without closing its TCP connection (power cut, cable pulled) gives
+    # back its open TrackPose stream: pinged when idle, closed when the ping goes unanswered.
+    keepalive_s: float = setting(60.0, help="HTTP/2 keepalive: ping a connection idle this long; 0 = off",
+                                 minimum=0.0)
+    keepalive_timeout_s: float = setting(20.0, help="close a connection whose keepalive ping is not answered "
+                                                    "within this", minimum=0.0)
+    max_message_mb: int = setting(16, help="gRPC message limit; bigger messages are refused before decoding",
+                                  minimum=1)
+    max_image_pixels: int = setting(4096 * 4096, help="largest image accepted (width x height)", minimum=1,
+                                    server_info="max_image_pixels")
+    max_objects_per_request: int = setting(16, help="most objects in one RefinePoses call", minimum=1,
+                                           server_info="max_objects_per_request")
+    ort_threads: int = setting(2, help="onnxruntime intra-op threads", minimum=0)
+    ort_providers: str = setting("CPUExecutionProvider", help="onnxruntime providers, comma-separated, in "
+                                                              "priority order")
+    mesh_cache_mb: int = setting(512, help="bytes of meshes (and their contour templates) kept loaded", minimum=1)
+    grace_s: float = setting(10.0, help="SIGTERM: in-flight calls get this long to finish", minimum=0.0)
+    log_level: str = setting("INFO", help="log level", choices=("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"))
+    log_json: bool = setting(False, help="log one JSON object per line")
+    tls_cert: str = setting("", help="PEM certificate; with --tls-key, the server speaks TLS")
+    tls_key: str = setting("", help="PEM private key of --tls-cert")
+    tls_client_ca: str = setting("", help="PEM; when set, clients must present a certificate it signed (mTLS)")
+    warmup: bool = setting(True, help="run the model once and load the first 64 meshes before reporting SERVING")
 
     @property
     def providers(self) -> list[str]:
         return [p.strip() for p in self.ort_providers.split(",") if p.strip()]
 
+    def validate(self) -> None:
+        """Raise ValueError naming the flag of the first setting out of its bounds or at odds
+        with another one."""
+        settings.check_bounds(self)
+        if self.default_passes > self.max_passes:
+            raise ValueError(f"--default-passes {self.default_passes} must be in 1..--max-passes ({self.max_passes})")
+        if self.default_polish_iterations > self.max_polish_iterations:
+            raise ValueError(f"--default-polish-iterations {self.default_polish_iterations} must be in "
+                             f"0..--max-polish-iterations ({self.max_polish_iterations})")
+        if self.default_iterations > self.max_iterations:
+            raise ValueError(f"--default-iterations {self.default_iterations} must be in "
+                             f"0..--max-iterations ({self.max_iterations})")
+        if self.keepalive_s > 0 and self.keepalive_timeout_s <= 0:
+            raise ValueError(f"--keepalive-timeout-s {self.keepalive_timeout_s} must be > 0 while --keepalive-s is on")
+        if bool(self.tls_cert) != bool(self.tls_key):
+            raise ValueError("TLS needs both --tls-cert and --tls-key")
+        if self.tls_client_ca and not self.tls_cert:
+            raise ValueError("--tls-client-ca needs --tls-cert and --tls-key (mTLS is TLS first)")
+        if self.pose_readout:
+            # imported here: the container's health probe imports this module and stays light
+            from service.readout import check_readout  # noqa: PLC0415
 
-def parse_bool(s: str) -> bool:
-    """A flag or environment value as a boolean; anything but the usual spellings is refused."""
-    if s.lower() in ("1", "true", "yes", "on"):
-        return True
-    if s.lower() in ("0", "false", "no", "off", ""):
-        return False
-    raise argparse.ArgumentTypeError(f"not a boolean: {s!r}")
+            try:
+                check_readout(self.pose_readout)
+            except ValueError as exc:
+                raise ValueError(f"--pose-readout: {exc}") from None
+
+    def effective(self, model_default_iterations: int, model_pose_readout: str) -> ServerConfig:
+        """The settings as served: the model's defaults where a setting defers to them, TrackPose's
+        default capped by the maximum."""
+        default_iterations = min(self.default_iterations or model_default_iterations, self.max_iterations)
+        return replace(self, default_iterations=default_iterations,
+                       track_iterations=min(self.track_iterations or default_iterations, self.max_iterations),
+                       pose_readout=self.pose_readout or model_pose_readout)
+
+    def server_info(self) -> dict[str, Any]:
+        """``ServerInfo`` field -> value, for every setting it reports."""
+        return {f.metadata["server_info"]: getattr(self, f.name) for f in fields(self) if f.metadata["server_info"]}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    defaults = ServerConfig()
-    for f in fields(ServerConfig):
-        default = getattr(defaults, f.name)
-        kind = parse_bool if isinstance(default, bool) else type(default)
-        env = "GMFLOW_" + f.name.upper()
-        parser.add_argument("--" + f.name.replace("_", "-"), type=kind, default=None,
-                            help=f"(env {env}, default {default!r})")
+    settings.add_arguments(parser, ServerConfig, env_prefix=ENV_PREFIX)
 
 
-def config_from(args: argparse.Namespace | None = None, environ: dict[str, str] | None = None) -> ServerConfig:
-    environ = os.environ if environ is None else environ
-    cfg = ServerConfig()
-    for f in fields(ServerConfig):
-        default = getattr(cfg, f.name)
-        kind = parse_bool if isinstance(default, bool) else type(default)
-        env = environ.get("GMFLOW_" + f.name.upper())
-        if env is not None:
-            setattr(cfg, f.name, kind(env))
-        if args is not None and getattr(args, f.name, None) is not None:
-            setattr(cfg, f.name, getattr(args, f.name))
-    return cfg
+def config_from(args: argparse.Namespace | None = None, environ: Mapping[str, str] | None = None) -> ServerConfig:
+    return settings.from_arguments(ServerConfig, args, environ, env_prefix=ENV_PREFIX)

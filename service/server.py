@@ -25,9 +25,8 @@ from service.config import ServerConfig
 from service.interceptor import ErrorMappingInterceptor
 from service.model import OnnxRefinerModel
 from service.pipeline import RefinementPipeline
-from service.readout import check_readout
 from service.rendering import RendererPool
-from service.servicer import Limits, PoseRefinerServicer
+from service.servicer import PoseRefinerServicer
 from service.telemetry import Telemetry
 
 log = logging.getLogger(__name__)
@@ -94,8 +93,6 @@ class ServerHandle:
 def _credentials(cfg: ServerConfig) -> grpc.ServerCredentials | None:
     if not cfg.tls_cert and not cfg.tls_key:
         return None
-    if not (cfg.tls_cert and cfg.tls_key):
-        raise ValueError("TLS needs both --tls-cert and --tls-key")
     key, cert = Path(cfg.tls_key).read_bytes(), Path(cfg.tls_cert).read_bytes()
     ca = Path(cfg.tls_client_ca).read_bytes() if cfg.tls_client_ca else None
     return grpc.ssl_server_credentials([(key, cert)], root_certificates=ca, require_client_auth=ca is not None)
@@ -150,8 +147,6 @@ def _load(handle: ServerHandle) -> None:
         handle.renderers = renderers
         polish = polish_config()
         handle.polish_renderers = RendererPool(polish.crop_size, polish.crop_size)  # GL contexts on first use
-        if handle.servicer.limits.default_iterations == 0:
-            handle.servicer.limits.default_iterations = model.spec.default_iterations
         pipeline = RefinementPipeline(model, catalog, renderers, handle.polish_renderers, polish,
                                       pose_readout=cfg.pose_readout or None)
         if cfg.warmup:
@@ -170,31 +165,11 @@ def _load(handle: ServerHandle) -> None:
 
 
 def create_server(cfg: ServerConfig, load_in_background: bool = True) -> ServerHandle:
-    if not 1 <= cfg.default_passes <= cfg.max_passes:
-        raise ValueError(f"--default-passes {cfg.default_passes} must be in 1..--max-passes ({cfg.max_passes})")
-    if not 0 <= cfg.default_polish_iterations <= cfg.max_polish_iterations:
-        raise ValueError(f"--default-polish-iterations {cfg.default_polish_iterations} must be in "
-                         f"0..--max-polish-iterations ({cfg.max_polish_iterations})")
-    if cfg.keepalive_s > 0 and cfg.keepalive_timeout_s <= 0:
-        raise ValueError(f"--keepalive-timeout-s {cfg.keepalive_timeout_s} must be > 0 while --keepalive-s is on")
-    if not 0.0 <= cfg.track_lost_score <= 1.0:
-        raise ValueError(f"--track-lost-score {cfg.track_lost_score} must be in 0..1 (0: never lost)")
-    if cfg.max_streams < 0:
-        raise ValueError(f"--max-streams {cfg.max_streams} must be >= 0 (0: TrackPose refused)")
-    if cfg.pose_readout:
-        try:
-            check_readout(cfg.pose_readout)
-        except ValueError as exc:
-            raise ValueError(f"--pose-readout: {exc}") from None
+    cfg.validate()
     telemetry = Telemetry()
     admission = AdmissionController(cfg.workers, cfg.queue_size)
-    limits = Limits(cfg.default_iterations, cfg.max_iterations, cfg.max_image_pixels, cfg.max_objects_per_request,
-                    track_iterations=cfg.track_iterations, default_passes=cfg.default_passes,
-                    max_passes=cfg.max_passes, default_polish_iterations=cfg.default_polish_iterations,
-                    max_polish_iterations=cfg.max_polish_iterations, never_worse=cfg.never_worse,
-                    track_lost_score=cfg.track_lost_score)
     streams = StreamSlots(cfg.max_streams)
-    servicer = PoseRefinerServicer(limits, admission, telemetry, streams)
+    servicer = PoseRefinerServicer(cfg, admission, telemetry, streams)
     # Threads for the admitted unary calls, the open streams and a reserve (EXTRA_THREADS) for
     # health checks and calls being refused; gRPC refuses anything past it.
     capacity = cfg.workers + cfg.queue_size + cfg.max_streams

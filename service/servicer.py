@@ -7,7 +7,6 @@ Errors are raised as domain exceptions and mapped to status codes by
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 from typing import Callable, Iterator
 
 import grpc
@@ -18,31 +17,19 @@ from gmflow.v1 import refiner_pb2_grpc as pb_grpc
 from service import __version__, convert
 from service.admission import AdmissionController, StreamSlots
 from service.catalog import ObjectCatalog
+from service.config import ServerConfig
 from service.errors import Cancelled, DeadlineExceeded, InvalidArgument, ShuttingDown
 from service.logs import request_id
 from service.pipeline import RefinementPipeline, RefineOptions, RefineTarget, StageTimes
 from service.telemetry import Telemetry
 
 
-@dataclass
-class Limits:
-    default_iterations: int
-    max_iterations: int
-    max_image_pixels: int
-    max_objects_per_request: int
-    track_iterations: int = 0  # TrackPose's default (0 = default_iterations); capped by max_iterations
-    default_passes: int = 1
-    max_passes: int = 4
-    default_polish_iterations: int = 0
-    max_polish_iterations: int = 3
-    never_worse: bool = False  # a request's never_worse when it leaves the field unset
-    track_lost_score: float = 0.0  # a TrackPose frame scoring below this is lost (keeps the last trusted pose)
-
-
 class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
-    def __init__(self, limits: Limits, admission: AdmissionController, telemetry: Telemetry,
+    def __init__(self, config: ServerConfig, admission: AdmissionController, telemetry: Telemetry,
                  streams: StreamSlots) -> None:
-        self.limits = limits
+        # the settings as served (the model's defaults filled in once it is loaded): requests'
+        # limits and defaults, and what GetServerInfo reports
+        self.limits = config
         self.admission = admission
         self.streams = streams
         self.telemetry = telemetry
@@ -51,7 +38,6 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
         self.model_name = ""
         self.model_sha = ""
         self.input_size = 0
-        self.pose_readout = ""
         self.score_kind = ""
 
     def attach(self, pipeline: RefinementPipeline, catalog: ObjectCatalog) -> None:
@@ -59,7 +45,8 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
         self.model_name = pipeline.model.spec.name
         self.model_sha = pipeline.model.spec.sha256
         self.input_size = pipeline.model.spec.input_size
-        self.pose_readout = pipeline.pose_readout  # the manifest's unless --pose-readout overrides it
+        # the pipeline's readout: the manifest's unless --pose-readout overrides it
+        self.limits = self.limits.effective(pipeline.model.spec.default_iterations, pipeline.pose_readout)
         self.score_kind = pipeline.score_kind  # the model folder's calibration where it fits the readout
 
     # ------------------------------------------------------------ helpers
@@ -81,19 +68,16 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
                 raise Cancelled("the client cancelled the call")
         return check
 
-    def _iterations(self, requested: int, default: int = 0) -> int:
-        return convert.count_from(requested, self._default_iterations(default), self.limits.max_iterations, "iterations")
-
-    def _default_iterations(self, default: int = 0) -> int:
-        return min(default or self.limits.default_iterations, self.limits.max_iterations)
+    def _iterations(self, requested: int, default: int) -> int:
+        return convert.count_from(requested, default, self.limits.max_iterations, "iterations")
 
     def _passes(self, requested: int) -> int:
-        # create_server checks 1 <= default_passes <= max_passes
+        # ServerConfig.validate checks 1 <= default_passes <= max_passes
         return convert.count_from(requested, self.limits.default_passes, self.limits.max_passes, "passes")
 
     def _polish_iterations(self, request: pb.RefinePoseRequest | pb.RefinePosesRequest | pb.TrackStart,
                            path: str = "") -> int:
-        # create_server checks 0 <= default_polish_iterations <= max_polish_iterations
+        # ServerConfig.validate checks 0 <= default_polish_iterations <= max_polish_iterations
         return convert.optional_count_from(request, "polish_iterations", self.limits.default_polish_iterations,
                                            self.limits.max_polish_iterations, path)
 
@@ -104,7 +88,8 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
 
     def _options(self, request: pb.RefinePoseRequest | pb.RefinePosesRequest) -> RefineOptions:
         """The request's iterations, passes and polish (validated, defaults filled in) and whether it wants the trace."""
-        return RefineOptions(iterations=self._iterations(request.iterations), passes=self._passes(request.passes),
+        return RefineOptions(iterations=self._iterations(request.iterations, self.limits.default_iterations),
+                             passes=self._passes(request.passes),
                              polish_iterations=self._polish_iterations(request), return_trace=request.return_trace)
 
     def _run(self, context, decode: Callable[[], tuple[np.ndarray, np.ndarray]], targets: list[RefineTarget],
@@ -189,16 +174,7 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
     def GetServerInfo(self, request, context) -> pb.ServerInfo:
         self._ready()
         return pb.ServerInfo(model=self.model_name, model_sha256=self.model_sha, input_size=self.input_size,
-                             default_iterations=self.limits.default_iterations, max_iterations=self.limits.max_iterations,
-                             max_image_pixels=self.limits.max_image_pixels,
-                             max_objects_per_request=self.limits.max_objects_per_request, version=__version__,
-                             default_track_iterations=self._default_iterations(self.limits.track_iterations),
-                             default_passes=self.limits.default_passes, max_passes=self.limits.max_passes,
-                             default_polish_iterations=self.limits.default_polish_iterations,
-                             max_polish_iterations=self.limits.max_polish_iterations,
-                             max_streams=self.streams.limit, pose_readout=self.pose_readout,
-                             score_kind=self.score_kind, never_worse=self.limits.never_worse,
-                             track_lost_score=self.limits.track_lost_score)
+                             version=__version__, score_kind=self.score_kind, **self.limits.server_info())
 
     def TrackPose(self, request_iterator: Iterator[pb.TrackPoseRequest], context) -> Iterator[pb.TrackPoseResponse]:
         """State per stream: object, camera message, refinement options, never-worse and the last

@@ -7,26 +7,33 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+from service.readout import READOUTS
+from service.settings import setting
+
 
 @dataclass
 class EvalConfig:
-    data: str = "data/synth-v1"
-    model: str = "models/gmflow-small"
-    method: str = "gmflow"  # gmflow | classical | init
-    backend: str = "onnx"  # onnx | torch (gmflow only)
-    checkpoint: str = ""  # torch backend: default <model>/checkpoint.pt
-    iterations: tuple[int, ...] = (1, 2, 4, 8)
-    default_iterations: int = 4  # the N that the headline, BOP metrics and AUROC use
-    batch_size: int = 8
-    limit: int = 0  # 0 = every sample
-    threads: int = 2
-    out: str = ""  # default: <model>/eval-<data name>[-<method>]
-    name: str = ""  # label in the report
-    meshes: str = ""  # BOP sets: the dataset's models folder (VSD, exact symmetries); synth sets need none
-    passes: int = 1  # gmflow/onnx: render-and-refine passes of default_iterations steps each
-    polish: int = 0  # gmflow/onnx: classical polish iterations after the last pass
-    pose_readout: str = ""  # gmflow/onnx: service.readout.READOUTS; empty = the model manifest's
-    never_worse: bool = False  # gmflow/onnx: the service's never-worse guard on the default column's pose
+    data: str = setting("data/synth-v1", help="benchmark shard folder")
+    model: str = setting("models/gmflow-small", help="exported model folder")
+    method: str = setting("gmflow", help="the refiner", choices=("gmflow", "classical", "init"))
+    backend: str = setting("onnx", help="gmflow's runtime", choices=("onnx", "torch"))
+    checkpoint: str = setting("", help="torch backend (default <model>/checkpoint.pt)")
+    iterations: tuple[int, ...] = setting((1, 2, 4, 8), help="comma-separated N to report")
+    default_iterations: int = setting(4, help="the N that the headline, BOP metrics and AUROC use", minimum=1)
+    batch_size: int = setting(8, help="samples per batch", minimum=1)
+    limit: int = setting(0, help="first samples only (0 = all)", minimum=0)
+    threads: int = setting(2, help="intra-op threads", minimum=0)
+    out: str = setting("", help="report folder (default <model>/eval-<data name>[-<method>])")
+    name: str = setting("", help="label in the report")
+    meshes: str = setting("", help="BOP sets: the dataset's models folder (VSD, exact symmetries); synth sets need none")
+    passes: int = setting(1, help="render-and-refine passes of --default-iterations steps (gmflow/onnx; needs full "
+                                  "images)", minimum=1)
+    polish: int = setting(0, help="classical polish iterations after the last pass (gmflow/onnx; needs full images)",
+                          minimum=0)
+    pose_readout: str = setting("", help="which pose each step reports (gmflow/onnx); empty = the model manifest's",
+                                choices=("",) + READOUTS)
+    never_worse: bool = setting(False, help="the service's never-worse guard on the default N's pose (gmflow/onnx): "
+                                            "the initial pose where it is judged better; the report adds the share kept")
 
     @property
     def full_image_passes(self) -> bool:
