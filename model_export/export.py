@@ -5,8 +5,15 @@
 Writes ``encoder.onnx`` (once per request), ``step.onnx`` (one refinement iteration) and
 ``manifest.json`` (names, shapes, dtypes, dynamic axes, normalisation, opset, model config,
 default iterations, source checkpoint, git revision, sha256 of every file, and the figures of
-a quick onnxruntime benchmark on the exporting machine).  The pose-to-flow projection between
-steps is *not* in the graphs: the service runs it in numpy (``service.geometry``).
+a quick onnxruntime benchmark on the exporting machine) and the GFLOP of one encoder and one
+step run at batch 1, which ``gmflow bench ratio`` divides by the machine's matmul peak.  The
+pose-to-flow projection between steps is *not* in the graphs: the service runs it in numpy
+(``service.geometry``).
+
+    python -m model_export.export --count-gflop models/gmflow-small
+
+records the GFLOP in a model folder exported before they were counted (from its checkpoint.pt),
+leaving the graphs as they are.
 """
 
 from __future__ import annotations
@@ -75,6 +82,57 @@ def example_inputs(cfg: GMFlowConfig, batch: int = 2, seed: int = 0) -> tuple[to
     geometry = torch.zeros(batch, 2, s, s)
     geometry[:, 0, s // 4: 3 * s // 4, s // 4: 3 * s // 4] = 1.0
     return target, render, geometry
+
+
+GFLOP_METHOD = ("torch.utils.flop_counter.FlopCounterMode on the exported modules at batch 1: convolutions and "
+                "matrix products, 2 FLOPs per multiply-add; element-wise ops, pooling and grid_sample not counted")
+
+
+def count_gflop(model: GMFlow) -> dict:
+    """GFLOP of one encoder run and one step at batch 1 (what the compute floor is made of)."""
+    from torch.utils.flop_counter import FlopCounterMode  # noqa: PLC0415
+
+    cfg = model.cfg
+    enc_graph, step_graph = EncoderGraph(model).eval(), StepGraph(model).eval()
+    enc_in = example_inputs(cfg, batch=1)
+    counts = {}
+    with torch.no_grad():
+        with FlopCounterMode(display=False) as counter:
+            enc_out = enc_graph(*enc_in)
+        counts["encoder"] = counter.get_total_flops()
+        by_name = dict(zip(encoder_output_names(cfg), enc_out))
+        h = cfg.input_size // 8
+        step_in = tuple(torch.zeros(1, 2, h, h) if n == "flow" else by_name[n] for n in step_input_names(cfg))
+        with FlopCounterMode(display=False) as counter:
+            step_graph(*step_in)
+        counts["step"] = counter.get_total_flops()
+    return {**{k: round(v / 1e9, 4) for k, v in counts.items()}, "batch": 1, "method": GFLOP_METHOD}
+
+
+def record_gflop(model_dir: Path) -> dict:
+    """Count a model folder's GFLOP from its checkpoint and write them into its manifest."""
+    manifest_path = model_dir / "manifest.json"
+    manifest = json.loads(manifest_path.read_text())
+    model, _ = model_from_checkpoint(model_dir / "checkpoint.pt")
+    manifest["gflop"] = count_gflop(model)
+    manifest_path.write_text(json.dumps(manifest, indent=1))
+    return manifest["gflop"]
+
+
+def write_matmul_probe(path: Path) -> None:
+    """The one-node graph (float32 MatMul of two n x n inputs) with which the torch-free ``gmflow
+    bench ratio`` measures onnxruntime's matmul peak; committed as ``service/assets/matmul.onnx``."""
+    import onnx  # noqa: PLC0415
+    from onnx import TensorProto, helper  # noqa: PLC0415
+
+    a = helper.make_tensor_value_info("a", TensorProto.FLOAT, ["n", "n"])
+    b = helper.make_tensor_value_info("b", TensorProto.FLOAT, ["n", "n"])
+    c = helper.make_tensor_value_info("c", TensorProto.FLOAT, ["n", "n"])
+    graph = helper.make_graph([helper.make_node("MatMul", ["a", "b"], ["c"])], "matmul_peak", [a, b], [c])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="gmflow")
+    model.ir_version = 8
+    onnx.checker.check_model(model, full_check=True)
+    onnx.save(model, str(path))
 
 
 def _sha256(path: Path) -> str:
@@ -149,6 +207,7 @@ def export(checkpoint: Path, out: Path, default_iterations: int = 4, benchmark: 
         "git_revision": _git_revision(),
         "exported_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "sha256": {name: _sha256(out / name) for name in ("encoder.onnx", "step.onnx")},
+        "gflop": count_gflop(model),
     }
     if benchmark:
         manifest["benchmark"] = quick_benchmark(out, cfg, step_names, enc_in, step_in)
@@ -183,13 +242,20 @@ def quick_benchmark(out: Path, cfg: GMFlowConfig, step_names, enc_in, step_in, r
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description="Export a GMFlow checkpoint to encoder.onnx + step.onnx + manifest.json")
-    parser.add_argument("--checkpoint", type=Path, required=True)
-    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--checkpoint", type=Path)
+    parser.add_argument("--out", type=Path)
+    parser.add_argument("--count-gflop", type=Path, default=None, metavar="MODEL_DIR",
+                        help="only count MODEL_DIR's GFLOP (from its checkpoint.pt) and record them in its manifest")
     parser.add_argument("--iterations", type=int, default=4, help="default iterations recorded in the manifest")
     parser.add_argument("--pose-readout", choices=READOUTS, default="head",
                         help="which pose each step reports (service.readout); measure with gmflow eval --pose-readout")
     parser.add_argument("--no-benchmark", action="store_true")
     args = parser.parse_args(argv)
+    if args.count_gflop:
+        print(json.dumps(record_gflop(args.count_gflop), indent=1))
+        return
+    if args.checkpoint is None or args.out is None:
+        parser.error("--checkpoint and --out are required (or --count-gflop MODEL_DIR)")
     manifest = export(args.checkpoint, args.out, args.iterations, benchmark=not args.no_benchmark,
                       pose_readout=args.pose_readout)
     print(json.dumps({k: manifest[k] for k in ("name", "sha256")} | {"benchmark": manifest.get("benchmark")}, indent=1))

@@ -1,6 +1,7 @@
 """``gmflow bench``: the service benchmark and the pipeline benchmark.
 
     gmflow bench service [--target HOST:PORT --metrics-url URL --server-pid PID] [--json out.json]
+    gmflow bench ratio [--model DIR --iterations 4 --threads 2 --json out.json]
     gmflow bench pipeline [--model DIR --checkpoint FILE --threads 2 --json out.json]
 
 ``service`` starts a ``gmflow serve`` subprocess (or measures the one at ``--target``) and
@@ -16,6 +17,9 @@ demo objects):
 * CPU (utime + stime from ``/proc/<pid>/stat`` over the run's wall time, 100 % = one core)
   and resident memory (``VmRSS`` sampled during the run, ``VmHWM``) of the server process,
   and the load tester's own CPU, since both share the machine's cores.
+
+``ratio`` (:mod:`service.bench_ratio`) sets end to end against the model's compute floor and gRPC
+against in-process, measured together in one run.
 
 ``pipeline`` (ONNX Runtime vs PyTorch eager per stage) comes with the ``train`` extra, which
 registers it under the ``gmflow.bench`` entry-point group (:mod:`service.commands`); so may
@@ -36,6 +40,7 @@ import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
 
+from service import bench_ratio
 from service.commands import BENCH_GROUP, registered
 from service.loadtest import LoadSpec, RequestSet, generate_requests, open_channels, run_load
 
@@ -326,6 +331,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     m.add_argument("--warmup", type=int, default=6, help="calls before measuring (renderers, caches, ORT arenas)")
     m.add_argument("--json", default="", help="write the results as JSON here")
     s.set_defaults(run_benchmark=run_service_bench)
+    bench_ratio.add_parser(sub)
     for name, benchmark in registered(BENCH_GROUP).items():
         benchmark.add_parser(sub, name).set_defaults(run_benchmark=benchmark.run)
 

@@ -32,6 +32,13 @@ class ModelSpec:
     step_inputs: tuple[str, ...]
     step_outputs: tuple[str, ...]
     sha256: str  # of step.onnx + encoder.onnx, for ServerInfo
+    # GFLOP of one encoder run and one step at batch 1, counted at export (0: not recorded)
+    encoder_gflop: float = 0.0
+    step_gflop: float = 0.0
+
+    def gflop(self, iterations: int) -> float:
+        """What one refinement of ``iterations`` steps computes in the graphs."""
+        return self.encoder_gflop + iterations * self.step_gflop
 
 
 class OnnxRefinerModel:
@@ -93,6 +100,8 @@ class OnnxRefinerModel:
             step_inputs=tuple(i["name"] for i in m["step"]["inputs"]),
             step_outputs=tuple(o["name"] for o in m["step"]["outputs"]),
             sha256=hashlib.sha256("".join(sorted(m["sha256"].values())).encode()).hexdigest(),
+            encoder_gflop=float(m.get("gflop", {}).get("encoder", 0.0)),
+            step_gflop=float(m.get("gflop", {}).get("step", 0.0)),
         )
         log.info("loaded model %s from %s (providers %s, %d intra-op threads)", self.spec.name, self.dir, wanted,
                  intra_op_threads)
