@@ -128,8 +128,9 @@ def start_server(args: argparse.Namespace, workdir: Path) -> ServerUnderTest:
     port_file, log_path = workdir / "port", workdir / "server.log"
     cmd = [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", "0", "--metrics-port", "0",
            "--health-port", "-1", "--port-file", str(port_file), "--log-level", "WARNING"]
-    for flag in ("model", "objects", "workers", "ort_threads", "queue_size", "pose_readout"):
-        value = getattr(args, flag)
+    for flag in ("model", "objects", "workers", "ort_threads", "queue_size", "pose_readout", "max_batch",
+                 "max_batch_delay_ms"):
+        value = getattr(args, flag, None)
         if value not in (None, ""):
             cmd += ["--" + flag.replace("_", "-"), str(value)]
     with open(log_path, "wb") as log:
@@ -319,6 +320,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--ort-threads", type=int, default=None)
     g.add_argument("--queue-size", type=int, default=None)
     g.add_argument("--pose-readout", default="", help="which pose the server reports (default: the model manifest's)")
+    g.add_argument("--max-batch", type=int, default=None, help="dynamic batching's object bound (1 = off)")
+    g.add_argument("--max-batch-delay-ms", type=float, default=None, help="dynamic batching's delay")
     m = s.add_argument_group("measurement")
     m.add_argument("--rpc", choices=("RefinePose", "RefinePoses", "TrackPose"), default="RefinePose")
     m.add_argument("--scenes", type=int, default=8)
@@ -354,7 +357,8 @@ def run_service_bench(args: argparse.Namespace) -> int:
             server = start_server(args, Path(tmp))
             defaults = ServerConfig()
             config = (f"workers {args.workers or defaults.workers}, ort-threads {args.ort_threads or defaults.ort_threads}, "
-                      f"queue {args.queue_size or defaults.queue_size}")
+                      f"queue {args.queue_size or defaults.queue_size}, max-batch {args.max_batch or defaults.max_batch}"
+                      f" (delay {args.max_batch_delay_ms or defaults.max_batch_delay_ms} ms)")
         try:
             info = wait_serving(server.target, channel_kwargs)
             config += f"; model {info.model}, pose readout {info.pose_readout}"

@@ -24,6 +24,7 @@ from typing import Callable, Iterator, Sequence
 import numpy as np
 
 from service import geometry as geo
+from service.batching import BatchingConfig, DynamicBatcher
 from service.calibration import Scorer, make_scorer
 from service.catalog import ObjectCatalog
 from service.classical import ClassicalConfig, ClassicalRefiner, RigidObject, polish_config
@@ -243,9 +244,13 @@ class RefinementPipeline:
 
     def __init__(self, model: OnnxRefinerModel, catalog: ObjectCatalog, renderers: RendererPool,
                  polish_renderers: RendererPool | None = None, polish: ClassicalConfig | None = None,
-                 pose_readout: str | None = None) -> None:
+                 pose_readout: str | None = None, batching: BatchingConfig | None = None,
+                 observe_batch: Callable[[int, int], None] = lambda objects, calls: None) -> None:
         self.model = model
         self.loop = RefinementLoop(model, pose_readout)
+        # concurrent calls' loops merged into one batch (service.batching); None = each runs its own
+        self.batcher = (DynamicBatcher(self.loop.iterate, batching.max_objects, batching.max_delay_s, observe_batch)
+                        if batching is not None and batching.enabled else None)
         self.catalog = catalog
         self.renderers = renderers
         self.size = model.spec.input_size
@@ -409,8 +414,13 @@ class RefinementPipeline:
         check: Callable[[], None] = lambda: None,
         times: StageTimes | None = None,
     ) -> tuple[list[RefinementResult], StageTimes, int]:
-        """:meth:`RefinementLoop.iterate`: the network loop on objects already cropped and rendered."""
-        return self.loop.iterate(prepared, iterations, return_trace, check, times)
+        """:meth:`RefinementLoop.iterate`: the network loop on objects already cropped and rendered
+        (merged with concurrent calls' objects where batching is on)."""
+        return (self.batcher or self.loop).iterate(prepared, iterations, return_trace, check, times)
+
+    def close(self) -> None:
+        if self.batcher is not None:
+            self.batcher.close()
 
 
 def score_inputs(p: PreparedObject, pose: np.ndarray, head_pose: np.ndarray, before_last: np.ndarray,

@@ -19,6 +19,7 @@ from grpc_reflection.v1alpha import reflection
 from gmflow.v1 import refiner_pb2, refiner_pb2_grpc
 from service import logs
 from service.admission import AdmissionController, StreamSlots
+from service.batching import BatchingConfig
 from service.catalog import ObjectCatalog
 from service.classical import polish_config
 from service.config import ServerConfig
@@ -58,6 +59,7 @@ class ServerHandle:
     failed: list[BaseException] = field(default_factory=list)
     renderers: RendererPool | None = None
     polish_renderers: RendererPool | None = None
+    pipeline: RefinementPipeline | None = None
     _metrics_server: object | None = None
     _health_server: grpc.Server | None = None
 
@@ -84,6 +86,8 @@ class ServerHandle:
             self._health_server.stop(0).wait(1)
         if self._metrics_server is not None:
             self._metrics_server.shutdown()
+        if self.pipeline is not None:
+            self.pipeline.close()
         if self.renderers is not None:
             self.renderers.close()
         if self.polish_renderers is not None:
@@ -148,7 +152,10 @@ def _load(handle: ServerHandle) -> None:
         polish = polish_config()
         handle.polish_renderers = RendererPool(polish.crop_size, polish.crop_size)  # GL contexts on first use
         pipeline = RefinementPipeline(model, catalog, renderers, handle.polish_renderers, polish,
-                                      pose_readout=cfg.pose_readout or None)
+                                      pose_readout=cfg.pose_readout or None,
+                                      batching=BatchingConfig(cfg.max_batch, cfg.max_batch_delay_ms / 1e3),
+                                      observe_batch=handle.telemetry.observe_batch)
+        handle.pipeline = pipeline
         if cfg.warmup:
             model.warmup((1, 2))
             for object_id in catalog.ids()[:64]:

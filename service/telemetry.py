@@ -54,11 +54,19 @@ class Telemetry:
                                buckets=(0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0), registry=r)
         self.initial_kept = Counter("gmflow_initial_kept", "Objects whose initial pose the never-worse guard returned",
                                     registry=r)
+        self.batch_objects = Histogram("gmflow_batch_objects", "Objects per network batch (dynamic batching)",
+                                       buckets=(1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64), registry=r)
+        self.batch_calls = Histogram("gmflow_batch_calls", "Calls merged per network batch (dynamic batching)",
+                                     buckets=(1, 2, 3, 4, 6, 8, 12, 16), registry=r)
         self.track_lost = Counter("gmflow_track_lost_frames", "TrackPose frames scored below --track-lost-score",
                                   registry=r)
 
     def attach_live(self, read: Callable[[], dict[str, float]]) -> None:
         self.registry.register(_LiveGauges(read))
+
+    def observe_batch(self, objects: int, calls: int) -> None:
+        self.batch_objects.observe(objects)
+        self.batch_calls.observe(calls)
 
     def observe_stages(self, times: StageTimes) -> None:
         for name in STAGES:
