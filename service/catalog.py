@@ -224,6 +224,29 @@ class ObjectCatalog:
         lo, hi = mesh.bounds
         corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
         symmetries = tuple(symmetry_transforms(info.symmetries_discrete, info.symmetries_continuous, info.diameter))
-        nbytes = int(mesh.vertices.nbytes + mesh.faces.nbytes + points.nbytes) * 3  # + render copies
+        nbytes = mesh_nbytes(mesh, points)
         return ObjectModel(info=info, mesh=mesh, points=np.asarray(points, dtype=np.float64), bbox_corners=corners,
                            symmetries=symmetries, nbytes=nbytes)
+
+
+TEXTURE_ATTRIBUTES = ("image", "baseColorTexture", "metallicRoughnessTexture", "normalTexture", "occlusionTexture",
+                      "emissiveTexture")
+
+
+def mesh_nbytes(mesh, points: np.ndarray) -> int:
+    """What a cached mesh costs in memory: its geometry and per-vertex attributes (UVs, colours)
+    and its texture image's pixels, each about three times (trimesh's arrays, pyrender's copies
+    and the GL buffers or textures of the renderers that drew it)."""
+    arrays = [mesh.vertices, mesh.faces, points]
+    visual = mesh.visual
+    if visual.kind == "texture" and getattr(visual, "uv", None) is not None:
+        arrays.append(np.asarray(visual.uv))
+    elif visual.kind == "vertex":
+        arrays.append(np.asarray(visual.vertex_colors))
+    material = getattr(visual, "material", None)
+    texture_bytes = 0
+    for name in TEXTURE_ATTRIBUTES:  # a simple material's image, or a PBR material's textures
+        image = getattr(material, name, None)
+        if image is not None and hasattr(image, "getbands"):  # PIL: width x height x its bands
+            texture_bytes += image.size[0] * image.size[1] * len(image.getbands())
+    return 3 * (sum(int(a.nbytes) for a in arrays) + texture_bytes)

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
+from PIL import Image
 
 from service.catalog import ObjectCatalog
 from service.errors import ModelError, NotFound
@@ -120,6 +121,31 @@ def test_cache_is_bounded_and_evicts_least_recently_used(tmp_path: Path) -> None
     assert catalog.misses == misses + 1
     catalog.get("4")  # "5" was the least recently used, not "4"
     assert catalog.misses == misses + 1
+
+
+def write_textured_box(path: Path, side_px: int) -> None:
+    """A box with UVs and a ``side_px`` square RGB texture, as a binary glTF (texture embedded)."""
+    box = trimesh.creation.box(extents=BOX_MM)
+    uv = np.random.default_rng(0).random((len(box.vertices), 2))
+    pixels = np.random.default_rng(1).integers(0, 255, (side_px, side_px, 3), dtype=np.uint8)
+    box.visual = trimesh.visual.TextureVisuals(uv=uv, image=Image.fromarray(pixels))
+    box.export(path)
+
+
+def test_a_texture_counts_against_the_cache_bound(tmp_path: Path) -> None:
+    folder = tmp_path / "models"
+    folder.mkdir()
+    (folder / "models_info.json").write_text(json.dumps({i: box_info() for i in ("1", "2", "3")}))
+    for object_id in ("1", "2"):
+        write_textured_box(folder / f"obj_{int(object_id):06d}.glb", 512)
+    write_box(folder / "obj_000003.ply")
+    textured, plain = ObjectCatalog(folder).get("1"), ObjectCatalog(folder).get("3")
+    assert textured.mesh.visual.kind == "texture"
+    assert textured.nbytes >= plain.nbytes + 3 * 512 * 512 * 3  # the pixels, in memory about three times
+    catalog = ObjectCatalog(folder, max_cache_bytes=int(1.5 * textured.nbytes))
+    catalog.get("1")
+    catalog.get("2")
+    assert catalog.cached_bytes == textured.nbytes  # the second texture evicted the first
 
 
 def test_an_object_bigger_than_the_bound_is_still_served(tmp_path: Path) -> None:
