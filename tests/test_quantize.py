@@ -1,0 +1,62 @@
+"""Int8 model folders (model_export.quantize): the real shipped graphs quantised on a few
+training-split samples load in the service as a model folder, hold int8 weights, and refine
+close to the float32 model."""
+
+from __future__ import annotations
+
+import json
+import numpy as np
+import onnx
+import pytest
+
+from model_export.evaluation.shards import load_benchmark
+from model_export.quantize import quantize_folder
+from model_export.synth import SynthConfig, write_shard
+from service.model import OnnxRefinerModel
+from service.pipeline import RefinementLoop, RefineTarget, prepare_rendered
+from tests.support import model_dir
+
+SAMPLES = 6
+
+
+@pytest.fixture(scope="module")
+def train_set(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("train-tiny")
+    size = json.loads((model_dir() / "manifest.json").read_text())["input_size"]
+    write_shard((SynthConfig(num_shapes=3, crop_size=size), 61, 0, SAMPLES, str(folder), False))
+    return folder
+
+
+@pytest.fixture(scope="module")
+def int8_folder(train_set, tmp_path_factory):
+    out = tmp_path_factory.mktemp("models") / "gmflow-small-int8"
+    result = quantize_folder(model_dir(), [str(train_set)], SAMPLES, out)
+    return out, result
+
+
+def test_the_int8_folder_is_a_model_folder_with_int8_weights(int8_folder):
+    out, result = int8_folder
+    model = OnnxRefinerModel(out, intra_op_threads=1)  # the service's loader: sha256 checked
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["quantization"]["calibration"]["encoder_feeds"] == SAMPLES
+    assert manifest["gflop"] == json.loads((model_dir() / "manifest.json").read_text())["gflop"]
+    for graph in ("encoder", "step"):
+        initializers = onnx.load(str(out / f"{graph}.onnx")).graph.initializer
+        assert any(t.data_type == onnx.TensorProto.INT8 for t in initializers), graph
+        assert set(result["timing_ms"][graph]) == {"gmflow-small", "gmflow-small-int8"}
+    assert model.spec.step_inputs == OnnxRefinerModel(model_dir(), intra_op_threads=1).spec.step_inputs
+
+
+def test_int8_refines_close_to_float32(int8_folder, train_set):
+    data = load_benchmark(train_set)
+    loops = [RefinementLoop(OnnxRefinerModel(folder, intra_op_threads=1)) for folder in (model_dir(), int8_folder[0])]
+    moved, differ = [], []
+    for i in range(SAMPLES):
+        prepared = prepare_rendered(RefineTarget("x", data["pose_init"][i].astype(np.float64)),
+                                    data["K_crop"][i].astype(np.float64), data["target"][i], data["source"][i],
+                                    data["source_depth"][i])
+        fp32, int8 = (loop.iterate([prepared], 4)[0][0].pose for loop in loops)
+        moved.append(np.linalg.norm(fp32[:3, 3] - data["pose_init"][i][:3, 3]))
+        differ.append(np.linalg.norm(fp32[:3, 3] - int8[:3, 3]))
+    # the two agree far better than either moved from the start
+    assert np.median(differ) < 0.25 * np.median(moved)
