@@ -38,7 +38,6 @@ import argparse
 import hashlib
 import json
 import os
-import platform
 import tempfile
 import time
 from dataclasses import dataclass
@@ -48,6 +47,7 @@ from typing import Callable
 import numpy as np
 
 from service import geometry as geo
+from service.bench_ratio import cpu_name
 from service.readout import READOUTS
 
 MAX_IMAGE_PIXELS = 4096 * 4096
@@ -356,17 +356,6 @@ def format_report(result: dict) -> str:
     return "\n".join(lines)
 
 
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-
-    return platform.processor() or platform.machine()
-
-
 # ----------------------------------------------------------------------------- main
 
 
@@ -483,7 +472,7 @@ def run(args: argparse.Namespace) -> int:
     result = {
         "model": model.spec.name, "model_dir": str(args.model), "checkpoint": str(checkpoint),
         "input_size": model.spec.input_size, "batch": 1, "threads": args.threads, "repeats": args.repeats,
-        "cpu": _cpu_name(), "cpu_count": os.cpu_count(), "object_id": case.target.object_id,
+        "cpu": cpu_name(), "cpu_count": os.cpu_count(), "object_id": case.target.object_id,
         "pose_readout": pipeline.pose_readout, "stages": stages, "readouts": readouts,
         "readout_iterations": args.iterations[0], "compute": compute, "matmul_peak_gflops": round(peak, 2),
         "flops_method": "torch.utils.flop_counter.FlopCounterMode on the PyTorch modules: convolutions and matrix "

@@ -15,17 +15,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+from service.bench_ratio import cpu_name
+
 REPO_ROOT = Path(__file__).resolve().parent.parent
-
-
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def memory_gib() -> float:

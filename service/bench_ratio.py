@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import platform
 import sys
 import tempfile
 import time
@@ -159,13 +160,14 @@ def measure(args: argparse.Namespace) -> dict:
 
 
 def cpu_name() -> str:
+    """The CPU's model name (Linux), else what the platform says."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("model name"):
                 return line.split(":", 1)[1].strip()
     except OSError:
         pass
-    return ""
+    return platform.processor() or platform.machine()
 
 
 def format_report(r: dict) -> str:

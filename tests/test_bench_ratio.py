@@ -8,6 +8,7 @@ import subprocess
 import sys
 
 import numpy as np
+import onnxruntime as ort
 import pytest
 
 from model_export.export import count_gflop, write_matmul_probe
@@ -22,8 +23,6 @@ def test_the_committed_matmul_graph_is_what_the_export_side_builds(tmp_path):
 
 
 def test_the_matmul_peak_multiplies_for_real():
-    import onnxruntime as ort
-
     session = ort.InferenceSession(str(MATMUL_GRAPH), providers=["CPUExecutionProvider"])
     a, b = np.random.default_rng(1).standard_normal((2, 64, 64), dtype=np.float32)
     np.testing.assert_allclose(session.run(None, {"a": a, "b": b})[0], a @ b, rtol=1e-4, atol=1e-4)
