@@ -7,6 +7,7 @@ import os
 import pytest
 from hypothesis import settings
 
+from gmflow.v1 import refiner_pb2_grpc as pb_grpc
 from service.catalog import ObjectCatalog
 from tests.support import DEMO_OBJECTS, ServerProcess, model_dir
 
@@ -36,3 +37,10 @@ def server(request, shipped_model_dir):
     ``SERVER_WORKERS`` for another worker count (modules needing other flags define their own)."""
     with ServerProcess(model=shipped_model_dir, workers=getattr(request.module, "SERVER_WORKERS", 2)) as proc:
         yield proc
+
+
+@pytest.fixture(scope="module")
+def stub(server):
+    """A PoseRefiner stub on the module's server (a module may define its own, e.g. with other channel options)."""
+    with server.channel() as channel:
+        yield pb_grpc.PoseRefinerStub(channel)

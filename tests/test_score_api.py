@@ -25,12 +25,6 @@ MISSING_OBJECT_MAX_SCORE = 0.05
 
 
 @pytest.fixture(scope="module")
-def stub(server):
-    with server.channel() as channel:
-        yield pb_grpc.PoseRefinerStub(channel)
-
-
-@pytest.fixture(scope="module")
 def scenes(demo_catalog):
     """Plain scenes, occluded ones and far-off starts: refinements that end better and worse."""
     return (make_scenes(demo_catalog, 4, seed=300) + make_scenes(demo_catalog, 4, seed=310, occluded=True)

@@ -21,12 +21,6 @@ MIN_GAIN_M = 1e-4  # an improvement is at least 0.1 mm of ADD, not float noise
 
 
 @pytest.fixture(scope="module")
-def stub(server):
-    with server.channel() as channel:
-        yield pb_grpc.PoseRefinerStub(channel)
-
-
-@pytest.fixture(scope="module")
 def scenes(demo_catalog):
     """Single-object scenes, seeds 100..119 (the training noise model on the initial pose)."""
     return make_scenes(demo_catalog, NUM_SCENES, seed=100)

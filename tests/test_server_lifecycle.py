@@ -73,12 +73,6 @@ def server(shipped_model_dir):
         yield proc
 
 
-@pytest.fixture(scope="module")
-def stub(server):
-    with server.channel() as channel:
-        yield pb_grpc.PoseRefinerStub(channel)
-
-
 # ----------------------------------------------------------------------------- start
 
 

@@ -60,12 +60,6 @@ def make_video(catalog, seed: int = 5, gone_from: int | None = None) -> Video:
 
 
 @pytest.fixture(scope="module")
-def stub(server):
-    with server.channel() as channel:
-        yield pb_grpc.PoseRefinerStub(channel)
-
-
-@pytest.fixture(scope="module")
 def video(demo_catalog) -> Video:
     return make_video(demo_catalog)
 
