@@ -30,10 +30,14 @@ import platform
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from service.config import ServerConfig
 
 MATMUL_GRAPH = Path(__file__).resolve().parent / "assets" / "matmul.onnx"
 MATMUL_SIZE = 2048
@@ -72,17 +76,11 @@ def median_ms(seconds: list[float]) -> float:
 class InProcess:
     """The service's pipeline in this process, fed the decoded RefinePose requests."""
 
-    def __init__(self, model_dir: str, objects: str, threads: int, pose_readout: str) -> None:
-        from service.catalog import ObjectCatalog  # noqa: PLC0415
-        from service.model import OnnxRefinerModel  # noqa: PLC0415
-        from service.pipeline import RefinementPipeline  # noqa: PLC0415
-        from service.rendering import RendererPool  # noqa: PLC0415
+    def __init__(self, cfg: ServerConfig) -> None:
+        from service.stack import RefinementStack  # noqa: PLC0415
 
-        self.model = OnnxRefinerModel(model_dir, intra_op_threads=threads)
-        size = self.model.spec.input_size
-        self.renderers = RendererPool(size, size)
-        self.pipeline = RefinementPipeline(self.model, ObjectCatalog(objects), self.renderers,
-                                           pose_readout=pose_readout or None)
+        self.stack = RefinementStack.build(cfg)
+        self.model, self.pipeline = self.stack.model, self.stack.pipeline
 
     def refine(self, request, iterations: int) -> None:
         from service import convert  # noqa: PLC0415
@@ -94,7 +92,7 @@ class InProcess:
         self.pipeline.refine(image, K, [target], RefineOptions(iterations=iterations))
 
     def close(self) -> None:
-        self.renderers.close()
+        self.stack.close()
 
 
 def measure(args: argparse.Namespace) -> dict:
@@ -108,7 +106,9 @@ def measure(args: argparse.Namespace) -> dict:
     print("matmul peak ...", file=sys.stderr)
     peak = matmul_peak_gflops(args.threads)
     requests = generate_requests(objects, "RefinePose", args.scenes, iterations=args.iterations, encoding=args.encoding)
-    local = InProcess(model_dir, objects, args.threads, args.pose_readout)
+    # the server's own defaults for everything these flags leave alone
+    local = InProcess(replace(defaults, model=model_dir, objects=objects, ort_threads=args.threads,
+                              pose_readout=args.pose_readout or ""))
     spec = local.model.spec
     if not spec.encoder_gflop:
         raise SystemExit(f"{model_dir}/manifest.json records no GFLOP: python -m model_export.export --count-gflop "

@@ -44,14 +44,18 @@ class ServerConfig:
     # traffic and are refused with it under a flood: liveness probes get their own port.
     health_port: int = setting(50052, help="grpc.health.v1 alone, plaintext, with its own threads, for liveness "
                                            "probes; -1 = off, 0 = pick a free port", minimum=-1, maximum=65535)
-    workers: int = setting(2, help="requests computed concurrently (one renderer and ORT run each)", minimum=1)
+    workers: int = setting(2, help="requests computed concurrently (one renderer and ORT run each)", minimum=1,
+                               server_info="workers")
     # On few cores the network's intra-op threads use them all, so merging concurrent calls
     # trades idle waiting for larger products; whether it pays is measured (docs/performance.md).
     max_batch: int = setting(1, help="dynamic batching: most objects of concurrent calls refined in one network "
-                                     "batch; 1 = off (each call runs its own)", minimum=1, maximum=64)
+                                     "batch; 1 = off (each call runs its own)", minimum=1, maximum=64,
+                                 server_info="max_batch")
     max_batch_delay_ms: float = setting(2.0, help="dynamic batching: how long the oldest waiting call waits for "
-                                                  "others to join its batch", minimum=0.0, maximum=100.0)
-    queue_size: int = setting(8, help="admitted requests waiting for a worker; beyond: RESOURCE_EXHAUSTED", minimum=0)
+                                                  "others to join its batch", minimum=0.0, maximum=100.0,
+                                        server_info="max_batch_delay_ms")
+    queue_size: int = setting(8, help="admitted requests waiting for a worker; beyond: RESOURCE_EXHAUSTED", minimum=0,
+                                  server_info="queue_size")
     # Each open stream holds an RPC thread: the bound keeps threads free for unary calls and health checks.
     max_streams: int = setting(16, help="TrackPose streams open at once (0: TrackPose refused); beyond: "
                                         "RESOURCE_EXHAUSTED", minimum=0, server_info="max_streams")

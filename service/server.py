@@ -19,15 +19,10 @@ from grpc_reflection.v1alpha import reflection
 from gmflow.v1 import refiner_pb2, refiner_pb2_grpc
 from service import logs
 from service.admission import AdmissionController, StreamSlots
-from service.batching import BatchingConfig
-from service.catalog import ObjectCatalog
-from service.classical import polish_config
 from service.config import ServerConfig
 from service.interceptor import ErrorMappingInterceptor
-from service.model import OnnxRefinerModel
-from service.pipeline import RefinementPipeline
-from service.rendering import RendererPool
 from service.servicer import PoseRefinerServicer
+from service.stack import RefinementStack
 from service.telemetry import Telemetry
 
 log = logging.getLogger(__name__)
@@ -57,9 +52,7 @@ class ServerHandle:
     health_port: int | None = None
     ready: threading.Event = field(default_factory=threading.Event)
     failed: list[BaseException] = field(default_factory=list)
-    renderers: RendererPool | None = None
-    polish_renderers: RendererPool | None = None
-    pipeline: RefinementPipeline | None = None
+    stack: RefinementStack | None = None  # set once the model has loaded
     _metrics_server: object | None = None
     _health_server: grpc.Server | None = None
 
@@ -86,12 +79,8 @@ class ServerHandle:
             self._health_server.stop(0).wait(1)
         if self._metrics_server is not None:
             self._metrics_server.shutdown()
-        if self.pipeline is not None:
-            self.pipeline.close()
-        if self.renderers is not None:
-            self.renderers.close()
-        if self.polish_renderers is not None:
-            self.polish_renderers.close()
+        if self.stack is not None:
+            self.stack.close()
 
 
 def _credentials(cfg: ServerConfig) -> grpc.ServerCredentials | None:
@@ -145,17 +134,9 @@ def _start_health_server(cfg: ServerConfig, health_servicer: health.HealthServic
 def _load(handle: ServerHandle) -> None:
     cfg = handle.config
     try:
-        model = OnnxRefinerModel(cfg.model, cfg.ort_threads, cfg.providers)
-        catalog = ObjectCatalog(cfg.objects, max_cache_bytes=cfg.mesh_cache_mb * 2**20)
-        renderers = RendererPool(model.spec.input_size, model.spec.input_size)
-        handle.renderers = renderers
-        polish = polish_config()
-        handle.polish_renderers = RendererPool(polish.crop_size, polish.crop_size)  # GL contexts on first use
-        pipeline = RefinementPipeline(model, catalog, renderers, handle.polish_renderers, polish,
-                                      pose_readout=cfg.pose_readout or None,
-                                      batching=BatchingConfig(cfg.max_batch, cfg.max_batch_delay_ms / 1e3),
-                                      observe_batch=handle.telemetry.observe_batch)
-        handle.pipeline = pipeline
+        stack = RefinementStack.build(cfg, observe_batch=handle.telemetry.observe_batch)
+        handle.stack = stack
+        model, catalog, pipeline = stack.model, stack.catalog, stack.pipeline
         if cfg.warmup:
             model.warmup((1, 2))
             for object_id in catalog.ids()[:64]:
@@ -208,7 +189,7 @@ def create_server(cfg: ServerConfig, load_in_background: bool = True) -> ServerH
         "cache_bytes": servicer.catalog.cached_bytes if servicer.catalog else 0,
         "cache_hits": servicer.catalog.hits if servicer.catalog else 0,
         "cache_misses": servicer.catalog.misses if servicer.catalog else 0,
-        "renderers": sum(pool.count for pool in (handle.renderers, handle.polish_renderers) if pool is not None),
+        "renderers": handle.stack.renderer_count if handle.stack is not None else 0,
     })
     if cfg.metrics_port >= 0:
         from prometheus_client import start_http_server  # noqa: PLC0415

@@ -30,7 +30,7 @@ class _LiveGauges:
         yield GaugeMetricFamily("gmflow_mesh_cache_bytes", "Bytes held by the object mesh cache",
                                 value=values.get("cache_bytes", 0))
         yield GaugeMetricFamily("gmflow_renderers",
-                                "GL renderers (one per worker thread that rendered, and one per thread that polished)",
+                                "GL renderers (one per thread and pool that rendered: refine, polish, contour templates)",
                                 value=values.get("renderers", 0))
         yield CounterMetricFamily("gmflow_mesh_cache_hits", "Object mesh cache hits", value=values.get("cache_hits", 0))
         yield CounterMetricFamily("gmflow_mesh_cache_misses", "Object mesh cache misses (mesh loads)",

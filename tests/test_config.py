@@ -94,9 +94,11 @@ def test_an_unknown_pose_readout_is_refused_at_startup():
 
 def test_gmflow_serve_applies_the_same_precedence(shipped_model_dir):
     """The real server: an environment value is used, and a flag beats the environment."""
-    env = {"GMFLOW_MAX_ITERATIONS": "7", "GMFLOW_MAX_OBJECTS_PER_REQUEST": "5"}
+    env = {"GMFLOW_MAX_ITERATIONS": "7", "GMFLOW_MAX_OBJECTS_PER_REQUEST": "5", "GMFLOW_MAX_BATCH": "3"}
     with ServerProcess("--max-iterations", "9", model=shipped_model_dir, workers=1, env=env) as proc:
         with proc.channel() as channel:
             info = pb_grpc.PoseRefinerStub(channel).GetServerInfo(pb.GetServerInfoRequest(), timeout=10)
     assert info.max_iterations == 9
     assert info.max_objects_per_request == 5
+    assert (info.workers, info.queue_size) == (1, ServerConfig().queue_size)  # what admission runs with
+    assert (info.max_batch, info.max_batch_delay_ms) == (3, pytest.approx(ServerConfig().max_batch_delay_ms))

@@ -464,7 +464,7 @@ def soak_stage(total_calls: int, warmup_calls: int = 200, clients: int = 2) -> S
     result.series = {"samples": [vars(s) for s in samples]}
     warm, end = soak.samples[warmup], soak.samples[total_calls + 1]
     growth = 100.0 * (end.rss_mb - warm.rss_mb) / warm.rss_mb
-    renderer_bound = 2 * (workers + queue + DEFAULTS.max_streams + EXTRA_THREADS)  # two per RPC thread
+    renderer_bound = 3 * (workers + queue + DEFAULTS.max_streams + EXTRA_THREADS)  # a pool each: refine, polish, templates
     renderers_max = max(s.renderers for s in soak.samples.values())
     misses = metrics.value("gmflow_mesh_cache_misses_total")
     result.figures = {

@@ -275,7 +275,7 @@ class GetServerInfoRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class ServerInfo(_message.Message):
-    __slots__ = ("model", "model_sha256", "input_size", "default_iterations", "max_iterations", "max_image_pixels", "max_objects_per_request", "version", "default_track_iterations", "default_passes", "max_passes", "default_polish_iterations", "max_polish_iterations", "max_streams", "pose_readout", "score_kind", "never_worse", "track_lost_score")
+    __slots__ = ("model", "model_sha256", "input_size", "default_iterations", "max_iterations", "max_image_pixels", "max_objects_per_request", "version", "default_track_iterations", "default_passes", "max_passes", "default_polish_iterations", "max_polish_iterations", "max_streams", "pose_readout", "score_kind", "never_worse", "track_lost_score", "workers", "queue_size", "max_batch", "max_batch_delay_ms")
     MODEL_FIELD_NUMBER: _ClassVar[int]
     MODEL_SHA256_FIELD_NUMBER: _ClassVar[int]
     INPUT_SIZE_FIELD_NUMBER: _ClassVar[int]
@@ -294,6 +294,10 @@ class ServerInfo(_message.Message):
     SCORE_KIND_FIELD_NUMBER: _ClassVar[int]
     NEVER_WORSE_FIELD_NUMBER: _ClassVar[int]
     TRACK_LOST_SCORE_FIELD_NUMBER: _ClassVar[int]
+    WORKERS_FIELD_NUMBER: _ClassVar[int]
+    QUEUE_SIZE_FIELD_NUMBER: _ClassVar[int]
+    MAX_BATCH_FIELD_NUMBER: _ClassVar[int]
+    MAX_BATCH_DELAY_MS_FIELD_NUMBER: _ClassVar[int]
     model: str
     model_sha256: str
     input_size: int
@@ -312,4 +316,8 @@ class ServerInfo(_message.Message):
     score_kind: str
     never_worse: bool
     track_lost_score: float
-    def __init__(self, model: _Optional[str] = ..., model_sha256: _Optional[str] = ..., input_size: _Optional[int] = ..., default_iterations: _Optional[int] = ..., max_iterations: _Optional[int] = ..., max_image_pixels: _Optional[int] = ..., max_objects_per_request: _Optional[int] = ..., version: _Optional[str] = ..., default_track_iterations: _Optional[int] = ..., default_passes: _Optional[int] = ..., max_passes: _Optional[int] = ..., default_polish_iterations: _Optional[int] = ..., max_polish_iterations: _Optional[int] = ..., max_streams: _Optional[int] = ..., pose_readout: _Optional[str] = ..., score_kind: _Optional[str] = ..., never_worse: _Optional[bool] = ..., track_lost_score: _Optional[float] = ...) -> None: ...
+    workers: int
+    queue_size: int
+    max_batch: int
+    max_batch_delay_ms: float
+    def __init__(self, model: _Optional[str] = ..., model_sha256: _Optional[str] = ..., input_size: _Optional[int] = ..., default_iterations: _Optional[int] = ..., max_iterations: _Optional[int] = ..., max_image_pixels: _Optional[int] = ..., max_objects_per_request: _Optional[int] = ..., version: _Optional[str] = ..., default_track_iterations: _Optional[int] = ..., default_passes: _Optional[int] = ..., max_passes: _Optional[int] = ..., default_polish_iterations: _Optional[int] = ..., max_polish_iterations: _Optional[int] = ..., max_streams: _Optional[int] = ..., pose_readout: _Optional[str] = ..., score_kind: _Optional[str] = ..., never_worse: _Optional[bool] = ..., track_lost_score: _Optional[float] = ..., workers: _Optional[int] = ..., queue_size: _Optional[int] = ..., max_batch: _Optional[int] = ..., max_batch_delay_ms: _Optional[float] = ...) -> None: ...
