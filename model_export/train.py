@@ -17,7 +17,7 @@ import csv
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -28,39 +28,47 @@ from model_export.data import ShardDataset, augment_target
 from model_export.losses import sequence_loss
 from model_export.network import VARIANTS, GMFlow, GMFlowConfig, build_model
 from service import settings
+from service.settings import setting
 
 
 @dataclass
 class TrainConfig:
-    data: str = "data/train"  # shard folder(s), comma-separated: "data/train,data/train-occluded"
-    val: str = ""  # shard folder for the periodic validation (e.g. synth-v1); empty = none
-    out: str = "runs/gmflow-small"
-    variant: str = "gmflow-small"
-    input_size: int = 0  # crop side in pixels; 0 = the variant's (the shards must have been rendered at it)
-    use_gmc: bool = True
-    shape_constraint: bool = True
-    steps: int = 8000
-    batch_size: int = 8
-    iterations: int = 4  # N refinement steps unrolled in training
-    lr: float = 4e-4
-    weight_decay: float = 1e-4
-    betas: tuple[float, float] = (0.9, 0.999)
-    eps: float = 1e-8
-    pct_warmup: float = 0.05
-    grad_clip: float = 10.0
-    gamma: float = 0.8
-    flow_weight: float = 0.1
-    bf16: bool = True  # autocast (CPU or CUDA) for the convolutions; geometry and correlation stay fp32
-    device: str = "auto"  # auto (a CUDA GPU when there is one, else the CPU) | cpu | cuda
-    threads: int = 0  # 0 = torch default
-    seed: int = 0
-    checkpoint_every_s: float = 300.0
-    time_limit_s: float = 0.0  # stop (after saving last.pt) once this run has trained this long; 0 = no limit
-    val_every: int = 1000
-    val_samples: int = 96
-    log_every: int = 25
-    extra: dict = field(default_factory=dict)
-    init_from: str = ""  # start from this checkpoint's weights (fresh optimiser and schedule) when no last.pt
+    data: str = setting("data/train", help="shard folder(s), comma-separated: data/train,data/train-occluded")
+    val: str = setting("", help="shard folder for the periodic validation (e.g. data/synth-v1); empty = none")
+    out: str = setting("runs/gmflow-small",
+                       help="run folder (last.pt, metrics.csv, train_config.json); resumed from its last.pt")
+    variant: str = setting("gmflow-small", help="network variant (model_export.network.VARIANTS)",
+                           choices=tuple(VARIANTS))
+    input_size: int = setting(0, help="crop side in pixels; 0 = the variant's (the shards must be rendered at it)",
+                              minimum=0)
+    use_gmc: bool = setting(True, help="the Global Motion Capture module (paper ablation: off)")
+    shape_constraint: bool = setting(True, help="the pose-to-flow projection between steps (paper ablation: off)")
+    steps: int = setting(8000, help="optimiser steps of the whole run (resumes count from last.pt)", minimum=1)
+    batch_size: int = setting(8, help="samples per step on each rank", minimum=1)
+    iterations: int = setting(4, help="refinement steps N unrolled per sample", minimum=1)
+    lr: float = setting(4e-4, help="peak learning rate of the one-cycle schedule", minimum=0.0)
+    weight_decay: float = setting(1e-4, help="AdamW weight decay", minimum=0.0)
+    betas: tuple[float, float] = setting((0.9, 0.999), help="AdamW betas")
+    eps: float = setting(1e-8, help="AdamW epsilon", minimum=0.0)
+    pct_warmup: float = setting(0.05, help="share of the steps spent warming the learning rate up",
+                                minimum=0.0, maximum=1.0)
+    grad_clip: float = setting(10.0, help="gradient norm clip", minimum=0.0)
+    gamma: float = setting(0.8, help="weight of step i of N in the sequence loss is gamma^(N-i) (RAFT's decay)",
+                           minimum=0.0, maximum=1.0)
+    flow_weight: float = setting(0.1, help="weight of the flow loss against the pose loss", minimum=0.0)
+    bf16: bool = setting(True, help="autocast the convolutions to bfloat16; geometry and correlation stay fp32")
+    device: str = setting("auto", help="auto (a CUDA GPU when there is one, else the CPU), cpu or cuda",
+                          choices=("auto", "cpu", "cuda"))
+    threads: int = setting(0, help="torch intra-op threads; 0 = torch's default", minimum=0)
+    seed: int = setting(0, help="seed of the sample order and the augmentations")
+    checkpoint_every_s: float = setting(300.0, help="seconds between last.pt checkpoints", minimum=1.0)
+    time_limit_s: float = setting(0.0, help="stop, after saving last.pt, once this run has trained this long; "
+                                            "0 = no limit", minimum=0.0)
+    val_every: int = setting(1000, help="steps between validations on --val", minimum=1)
+    val_samples: int = setting(96, help="validation samples drawn from --val", minimum=1)
+    log_every: int = setting(25, help="steps between metrics.csv rows", minimum=1)
+    init_from: str = setting("", help="start from this checkpoint's weights (fresh optimiser and schedule) when "
+                                      "the run has no last.pt")
 
 
 def model_config(tc: TrainConfig) -> GMFlowConfig:
@@ -326,6 +334,10 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description="Train GMFlow on synthetic (or BOP-converted) shards.")
     settings.add_arguments(parser, TrainConfig)  # a misspelt boolean ("--bf16 flase") is refused, not read as false
     tc = settings.from_arguments(TrainConfig, parser.parse_args(argv))
+    try:
+        settings.check_bounds(tc)
+    except ValueError as exc:
+        parser.error(str(exc))
     print(f"training -> {train(tc)}")
 
 

@@ -125,3 +125,12 @@ def test_training_and_evaluation_flags_come_from_their_configs():
     parser = argparse.ArgumentParser()
     settings.add_arguments(parser, TrainConfig)
     assert settings.from_arguments(TrainConfig, parser.parse_args(["--betas", "0.8,0.99"])).betas == (0.8, 0.99)
+
+
+def test_training_settings_carry_help_and_refuse_values_outside_their_bounds(capsys):
+    from model_export import train  # noqa: PLC0415
+
+    assert all(f.metadata.get("help") for f in fields(TrainConfig)), "every training setting says what it is"
+    with pytest.raises(SystemExit) as exc:
+        train.main(["--gamma", "1.5", "--data", "nowhere"])
+    assert exc.value.code == 2 and "--gamma 1.5 must be in 0.0..1.0" in capsys.readouterr().err
