@@ -1,4 +1,5 @@
-"""What the probe scripts under ``research/probes/`` share: their flags and their recall table."""
+"""What the probe scripts under ``research/probes/`` share: their flags, the loop they probe and
+their recall table."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import argparse
 import numpy as np
 
 from model_export.evaluation.report import visibility_masks
+from service import geometry as geo
 
 
 def probe_parser(doc: str) -> argparse.ArgumentParser:
@@ -19,6 +21,25 @@ def probe_parser(doc: str) -> argparse.ArgumentParser:
     parser.add_argument("--limit", type=int, default=0)
     parser.add_argument("--threads", type=int, default=2)
     return parser
+
+
+def head_driven_steps(model, prepared: list, iterations: int) -> tuple[list[np.ndarray], dict[str, np.ndarray]]:
+    """The service's loop over ``prepared`` (service.pipeline.PreparedObject, one batch) with the
+    pose head driving it, no readout between steps: the head's poses (4x4 T_co) after the last
+    step and that step's outputs (``flow_inter`` (B, 2, h, w), ...)."""
+    to_nchw = lambda key: np.stack([getattr(p, key) for p in prepared]).transpose(0, 3, 1, 2).astype(np.float32)
+    state = model.encode(to_nchw("target_crop"), to_nchw("render_rgb"),
+                         np.stack([p.render_geometry for p in prepared]).astype(np.float32))
+    cells = model.spec.input_size // model.spec.flow_stride
+    flow = np.zeros((len(prepared), 2, cells, cells), dtype=np.float32)  # (B, 2, h, w): no flow before step 1
+    poses = [p.target.initial_pose.copy() for p in prepared]
+    for _ in range(iterations):
+        step = model.run_step(state, flow)
+        state["hidden"] = step["hidden_out"]
+        for i, p in enumerate(prepared):
+            poses[i] = geo.apply_pose_update(poses[i], step["rot6d"][i], step["trans_update"][i], p.K_crop)
+            flow[i] = p.projector.coarse_flow(poses[i]).transpose(2, 0, 1)  # (h, w, 2) -> (2, h, w)
+    return poses, step
 
 
 def recall_table(correct: dict[str, np.ndarray], visib_fract: np.ndarray, label_width: int) -> list[str]:

@@ -26,12 +26,11 @@ import numpy as np
 from tqdm import tqdm
 
 from model_export.evaluation.objects import GeneratedObjects, ProceduralObjects
-from model_export.evaluation.probes import probe_parser, recall_table
+from model_export.evaluation.probes import head_driven_steps, probe_parser, recall_table
 from model_export.evaluation.refiners import OnnxGMFlow
 from model_export.evaluation.shards import load_benchmark
 from model_export.evaluation.templates import BenchmarkTemplates
 from model_export.textures import APPEARANCE_CLASSES
-from service import geometry as geo
 from service import metrics
 from service.contour import ContourConfig
 from service.contour_stage import ContourStage, StageConfig
@@ -53,17 +52,7 @@ def network_outputs(args, data) -> dict[str, np.ndarray]:
     for start in tqdm(range(0, n, args.batch_size), desc="network"):
         idx = np.arange(start, min(start + args.batch_size, n))
         prepared = runner.prepared({k: v[idx] for k, v in data.items() if k != "_shards"})
-        to_nchw = lambda key: np.stack([getattr(p, key) for p in prepared]).transpose(0, 3, 1, 2).astype(np.float32)
-        state = model.encode(to_nchw("target_crop"), to_nchw("render_rgb"),
-                             np.stack([p.render_geometry for p in prepared]).astype(np.float32))
-        flow = np.zeros((len(prepared), 2, cells, cells), dtype=np.float32)
-        poses = [p.target.initial_pose.copy() for p in prepared]
-        for _ in range(args.iterations):
-            step = model.run_step(state, flow)
-            state["hidden"] = step["hidden_out"]
-            for i, p in enumerate(prepared):
-                poses[i] = geo.apply_pose_update(poses[i], step["rot6d"][i], step["trans_update"][i], p.K_crop)
-                flow[i] = p.projector.coarse_flow(poses[i]).transpose(2, 0, 1)
+        poses, step = head_driven_steps(model, prepared, args.iterations)
         for j, i in enumerate(idx):
             p = prepared[j]
             reading = readout.read(p, step["flow_inter"][j], poses[j], args.iterations, True)

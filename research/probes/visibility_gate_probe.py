@@ -22,12 +22,11 @@ import time
 import numpy as np
 from tqdm import tqdm
 
-from model_export.evaluation.probes import probe_parser, recall_table
+from model_export.evaluation.probes import head_driven_steps, probe_parser, recall_table
 from model_export.evaluation.refiners import OnnxGMFlow
 from model_export.evaluation.report import auroc, visibility_masks
 from model_export.evaluation.shards import ShardArrays, has_scene_depth, load_benchmark
 from model_export.synth import SCENE_DEPTH_KEY, decode_scene_depth
-from service import geometry as geo
 from service import metrics
 from service.pipeline import confirmed_score, score_from_consistency
 from service.readout import VISIBLE_NCC_THRESHOLD, cell_render_target_ncc, cells_to_fit, flow_pnp_pose
@@ -60,23 +59,6 @@ def score_variants(p, flow: np.ndarray, pose: np.ndarray, confirmed: np.ndarray)
     on_confirmed = score_from_consistency(float(diff[cells].mean() if cells is not None else diff.mean()))
     return [score_from_consistency(float(diff.mean())), on_confirmed, float(confirmed.mean()),
             confirmed_score(flow, pose_flow, p.projector, confirmed)[0]]
-
-
-def last_step(model, prepared, iterations: int) -> tuple[list[np.ndarray], np.ndarray]:
-    """The service's loop with the head's pose driving it: (head poses, last f_inter)."""
-    to_nchw = lambda key: np.stack([getattr(p, key) for p in prepared]).transpose(0, 3, 1, 2).astype(np.float32)
-    state = model.encode(to_nchw("target_crop"), to_nchw("render_rgb"),
-                         np.stack([p.render_geometry for p in prepared]).astype(np.float32))
-    cells = model.spec.input_size // model.spec.flow_stride
-    flow = np.zeros((len(prepared), 2, cells, cells), dtype=np.float32)
-    poses = [p.target.initial_pose.copy() for p in prepared]
-    for _ in range(iterations):
-        out = model.run_step(state, flow)
-        state["hidden"] = out["hidden_out"]
-        for i, p in enumerate(prepared):
-            poses[i] = geo.apply_pose_update(poses[i], out["rot6d"][i], out["trans_update"][i], p.K_crop)
-            flow[i] = p.projector.coarse_flow(poses[i]).transpose(2, 0, 1)
-    return poses, out["flow_inter"]
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -115,7 +97,8 @@ def main(argv: list[str] | None = None) -> None:
         idx = np.arange(start, min(start + args.batch_size, n))
         batch = {k: v[idx] for k, v in data.items() if k != "_shards"}
         prepared = runner.prepared(batch)
-        heads, flow_inter = last_step(runner.model, prepared, args.iterations)
+        heads, last = head_driven_steps(runner.model, prepared, args.iterations)
+        flow_inter = last["flow_inter"]
         for j, i in enumerate(idx):
             p, head, flow = prepared[j], heads[j], flow_inter[j]
             gt, pts = batch["pose_gt"][j].astype(np.float64), batch["points"][j].astype(np.float64)
