@@ -184,7 +184,7 @@ def test_a_manifest_naming_an_unknown_readout_is_refused(tmp_path):
 
 def test_the_shipped_model_names_its_readout():
     """The aligned fit where it was measured better: 63.7 against the head's 50.7 % on synth-v1
-    at N = 4 (models/gmflow-small/paired-head-vs-aligned.md), for 17 % more end-to-end latency
+    at N = 4 (docs/results/gmflow-small-v1/paired-head-vs-aligned.md), for 17 % more end-to-end latency
     (docs/results/bench/bench_readouts_128.txt)."""
     assert OnnxRefinerModel(REPO_ROOT / "models" / "gmflow-small").spec.pose_readout == "flow_pnp_visible_aligned"
 
@@ -231,8 +231,9 @@ def test_the_score_drops_where_the_image_does_not_show_the_object(tmp_path):
     noise = np.random.default_rng(0).integers(0, 256, size=batch["target"].shape, dtype=np.uint8)
     unseen, _, _ = refiner.pipeline.iterate(refiner.prepared(batch | {"target": noise}), 4)
     assert max(u.score for u in unseen) < 0.1
-    assert all(r.score > u.score for r, u in zip(seen, unseen))
-    assert np.mean([r.score for r in seen]) > 0.05
+    # a refinement that failed on its crop may score at the calibration's floor too: a tie
+    assert all(r.score >= u.score for r, u in zip(seen, unseen))
+    assert np.mean([r.score for r in seen]) > np.mean([u.score for u in unseen]) + 0.2
 
 
 def test_a_new_readout_is_one_registered_class(tmp_path, monkeypatch):

@@ -21,7 +21,8 @@ from tests.support import ServerProcess, make_scenes, refine_request
 
 SERVER_WORKERS = 1
 TIMEOUT_S = 60.0
-MISSING_OBJECT_MAX_SCORE = 0.05
+# docs/api.md's re-detect band (score < 0.1): a client told the object is missing looks again
+MISSING_OBJECT_MAX_SCORE = 0.1
 
 
 @pytest.fixture(scope="module")

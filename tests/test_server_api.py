@@ -228,9 +228,12 @@ def test_raw_png_and_jpeg_inputs(stub, scenes, demo_catalog):
                            timeout=TIMEOUT_S)
     # PNG is lossless: the server sees the very same pixels as the raw upload.
     np.testing.assert_allclose(pose_array(png.pose), pose_array(raw.pose), atol=1e-9)
-    # JPEG changes pixels a little; the answer stays close (within 2 % of the diameter).
-    diameter = demo_catalog.info(scene.object_ids[0]).diameter
-    assert pose_error(demo_catalog, scene.object_ids[0], pose_array(jpeg.pose), pose_array(raw.pose)) < 0.02 * diameter
+    # JPEG changes pixels a little, and an iterative refinement carries that through its steps:
+    # the answer moves by a fraction of the accuracy threshold (0.1 d), not to another solution.
+    object_id, diameter = scene.object_ids[0], demo_catalog.info(scene.object_ids[0]).diameter
+    for resp in (raw, jpeg):
+        assert pose_error(demo_catalog, object_id, pose_array(resp.pose), scene.poses_gt[0]) < 0.1 * diameter
+    assert pose_error(demo_catalog, object_id, pose_array(jpeg.pose), pose_array(raw.pose)) < 0.05 * diameter
 
 
 def test_unknown_rpc_method_is_unimplemented(server):
