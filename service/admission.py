@@ -1,15 +1,25 @@
 """Bounded admission: at most ``workers`` requests compute at once and at most ``queue_size``
 wait.  A request beyond that is refused at once (Overloaded -> RESOURCE_EXHAUSTED) instead of
-queueing forever; a waiting request gives up when its deadline passes."""
+queueing forever; a waiting request gives up when its deadline passes.
+
+Admitted work runs on ``workers`` dedicated compute threads (:meth:`AdmissionController.run`),
+not on the gRPC thread that carried the call: what the pipeline keeps per thread (a GL
+renderer per pool, with its uploaded meshes and textures; the polish's DIS state) then exists
+once per worker.  On gRPC's own threads it grew with every one of them that ever carried a
+call, tens of megabytes each for large textured meshes."""
 
 from __future__ import annotations
 
+import contextvars
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
-from typing import Callable, Iterator
+from typing import Callable, Iterator, TypeVar
 
 from service.errors import DeadlineExceeded, Overloaded, ShuttingDown
+
+T = TypeVar("T")
 
 
 class AdmissionController:
@@ -21,6 +31,8 @@ class AdmissionController:
         self.active = 0
         self.waiting = 0
         self.closed = False
+        # never queues: admission lets at most ``workers`` bodies call run() at once
+        self._compute = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="compute")
 
     @contextmanager
     def admit(self, timeout_s: float | None) -> Iterator[float]:
@@ -49,10 +61,19 @@ class AdmissionController:
                 self._cv.notify_all()
             self._slots.release()
 
+    def run(self, work: Callable[[], T]) -> T:
+        """``work()`` on a compute thread, from inside :meth:`admit`'s body; its result or its
+        exception.  The caller's context variables (the request id the logs carry) go with it."""
+        return self._compute.submit(contextvars.copy_context().run, work).result()
+
     def close(self) -> None:
         """Refuse new work from now on (admitted requests still finish)."""
         with self._lock:
             self.closed = True
+
+    def shutdown(self) -> None:
+        """End the compute threads once the work has drained (server stop)."""
+        self._compute.shutdown(wait=False, cancel_futures=True)
 
     def wait_idle(self, timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s

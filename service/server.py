@@ -79,6 +79,7 @@ class ServerHandle:
             self._health_server.stop(0).wait(1)
         if self._metrics_server is not None:
             self._metrics_server.shutdown()
+        self.admission.shutdown()
         if self.stack is not None:
             self.stack.close()
 

@@ -98,12 +98,14 @@ class PoseRefinerServicer(pb_grpc.PoseRefinerServicer):
         t0 = time.perf_counter()
         check = self._checker(context)
         with self.admission.admit(context.time_remaining()) as waited:
-            times = StageTimes()
-            times.ms["queue"] = waited * 1e3
-            check()
-            with times.stage("decode"):
-                image, K = decode()
-            results, times, n = pipeline.refine(image, K, targets, options, check, times, prefixes)
+            def work():
+                times = StageTimes()
+                times.ms["queue"] = waited * 1e3
+                check()
+                with times.stage("decode"):
+                    image, K = decode()
+                return pipeline.refine(image, K, targets, options, check, times, prefixes)
+            results, times, n = self.admission.run(work)
         self.telemetry.observe_stages(times)
         self.telemetry.refined.inc(len(results))
         self.telemetry.iterations.inc(n * sum(r.passes for r in results))

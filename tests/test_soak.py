@@ -2,7 +2,8 @@
 
 Bounds (stated here, reported in the README): resident memory grows by less than
 ``RSS_GROWTH_BOUND_MB`` between the end of warm-up and the end of the run; GL renderers never
-exceed two per RPC thread (the refinement's and the polish's, one each per thread at most); the mesh cache loads each
+exceed three per worker (the work runs on the workers' compute threads; a renderer each for the
+refinement, the polish and the contour templates); the mesh cache loads each
 mesh once and stays within its budget; the server-side latency of one fixed request, probed
 alone before and after the mixed load, grows by less than ``DRIFT_FACTOR`` once the machine's own
 speed change is divided out.
@@ -29,7 +30,6 @@ from grpc_health.v1 import health_pb2
 from gmflow.v1 import refiner_pb2 as pb
 from gmflow.v1 import refiner_pb2_grpc as pb_grpc
 from service.client import camera_message, image_message, pose_message
-from service.server import EXTRA_THREADS
 from tests.support import ServerProcess, make_scenes, refine_request, scrape_metrics
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(900)]  # ~2 min on an idle 2-core machine
@@ -161,11 +161,11 @@ def test_soak(shipped_model_dir, workload):
           f"{growth_mb:.1f} MB; renderers {renderers_warm:.0f} -> {renderers_end:.0f}")
     assert growth_mb < RSS_GROWTH_BOUND_MB, rss_curve
 
-    # Renderers: one per RPC thread at most for the refinement and one for the polish (GL
-    # contexts are per thread). A pool thread that serves its first refinement late in the run
-    # adds one then, so the bound (not "no growth late") is the invariant: a leak would exceed it.
+    # Renderers: GL contexts are per thread and the work runs on WORKERS compute threads, so at
+    # most one per worker and pool (refinement, polish, contour templates), however many RPC
+    # threads carried the calls: a renderer per RPC thread, or a leak, would exceed it.
     renderer_curve = [v[1] for _, v in sorted(samples.items())]
-    assert max(renderer_curve) <= 2 * (WORKERS + QUEUE + EXTRA_THREADS), renderer_curve
+    assert max(renderer_curve) <= 3 * WORKERS, renderer_curve
     # Mesh cache: every mesh loaded once (at warm-up), nothing reloaded or accumulated.
     assert metrics.value("gmflow_mesh_cache_misses_total") == 6
     assert cache_end == cache_warm

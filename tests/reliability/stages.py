@@ -27,7 +27,6 @@ from gmflow.v1 import refiner_pb2_grpc as pb_grpc
 from service.catalog import ObjectCatalog
 from service.client import camera_message, image_message, pose_array, pose_message
 from service.config import ServerConfig
-from service.server import EXTRA_THREADS
 from tests import test_envoy, test_fuzz, test_overload
 from tests.reliability.meshes import LARGE_OBJECTS, write_soak_objects
 from tests.support import DEMO_OBJECTS, ServerProcess, make_scenes, refine_request, scrape_metrics, wait_until
@@ -464,7 +463,7 @@ def soak_stage(total_calls: int, warmup_calls: int = 200, clients: int = 2) -> S
     result.series = {"samples": [vars(s) for s in samples]}
     warm, end = soak.samples[warmup], soak.samples[total_calls + 1]
     growth = 100.0 * (end.rss_mb - warm.rss_mb) / warm.rss_mb
-    renderer_bound = 3 * (workers + queue + DEFAULTS.max_streams + EXTRA_THREADS)  # a pool each: refine, polish, templates
+    renderer_bound = 3 * workers  # per compute thread, a pool each: refine, polish, templates
     renderers_max = max(s.renderers for s in soak.samples.values())
     misses = metrics.value("gmflow_mesh_cache_misses_total")
     result.figures = {
