@@ -79,6 +79,7 @@ class InProcess:
     def __init__(self, cfg: ServerConfig) -> None:
         from service.stack import RefinementStack  # noqa: PLC0415
 
+        self.cfg = cfg
         self.stack = RefinementStack.build(cfg)
         self.model, self.pipeline = self.stack.model, self.stack.pipeline
 
@@ -86,7 +87,7 @@ class InProcess:
         from service import convert  # noqa: PLC0415
         from service.pipeline import RefineOptions  # noqa: PLC0415
 
-        image = convert.image_from_proto(request.image, 4096 * 4096)
+        image = convert.image_from_proto(request.image, self.cfg.max_image_pixels)
         K = convert.camera_from_proto(request.camera, image.shape)
         target = convert.target_from(request.object_id, request.initial_pose, "object_id", "initial_pose", False)
         self.pipeline.refine(image, K, [target], RefineOptions(iterations=iterations))

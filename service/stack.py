@@ -12,7 +12,6 @@ from typing import Callable
 
 from service.batching import BatchingConfig
 from service.catalog import ObjectCatalog
-from service.classical import polish_config
 from service.config import ServerConfig
 from service.model import OnnxRefinerModel
 from service.pipeline import RefinementPipeline
@@ -33,9 +32,8 @@ class RefinementStack:
         model = OnnxRefinerModel(cfg.model, cfg.ort_threads, cfg.providers)
         catalog = ObjectCatalog(cfg.objects, max_cache_bytes=cfg.mesh_cache_mb * 2**20)
         size = model.spec.input_size
-        polish = polish_config()
+        # the pipeline makes its polish and contour-template pools itself (their own sizes)
         pipeline = RefinementPipeline(model, catalog, RendererPool(size, size),
-                                      RendererPool(polish.crop_size, polish.crop_size), polish,
                                       pose_readout=cfg.pose_readout or None,
                                       batching=BatchingConfig(cfg.max_batch, cfg.max_batch_delay_ms / 1e3),
                                       observe_batch=observe_batch)
