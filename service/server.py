@@ -37,6 +37,7 @@ HEALTH_MAX_RPCS = 64
 
 
 SHUTDOWN_LINGER_S = 0.5  # after the drain, keep refusing with UNAVAILABLE this long
+STACK_CLOSE_WAIT_S = 2.0  # after the gRPC stop, how long work still computing may take before the stack closes
 
 
 @dataclass
@@ -80,8 +81,17 @@ class ServerHandle:
         if self._metrics_server is not None:
             self._metrics_server.shutdown()
         self.admission.shutdown()
-        if self.stack is not None:
+        if self.stack is None:
+            return
+        # A call still computing past the grace (its RPC cancelled by the stop above, its
+        # compute thread not interruptible) may be rendering: closing the renderer pools under
+        # it would free a GL context in use.  Wait a little longer, then leave the pools to the
+        # process's exit rather than close them under running work.
+        if self.admission.wait_idle(STACK_CLOSE_WAIT_S):
             self.stack.close()
+        else:
+            log.warning("shutdown: %d call(s) still computing %.1f s after the grace period; "
+                        "renderers are left to process exit", self.admission.active, STACK_CLOSE_WAIT_S)
 
 
 def _credentials(cfg: ServerConfig) -> grpc.ServerCredentials | None:
