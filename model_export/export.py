@@ -14,6 +14,13 @@ pose-to-flow projection between steps is *not* in the graphs: the service runs i
 
 records the GFLOP in a model folder exported before they were counted (from its checkpoint.pt),
 leaving the graphs as they are.
+
+    python -m model_export.export --regraph models/gmflow-small
+
+exports a model folder's graphs again from its own checkpoint.pt, after a change to how the
+network is written rather than to its weights (a faster formulation of an op), keeping what the
+folder's manifest holds beyond an export (its readout, default iterations and score calibration)
+and recording the graphs it replaced under ``regraphed_from``.
 """
 
 from __future__ import annotations
@@ -21,7 +28,9 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import os
 import subprocess
+import tempfile
 import time
 from pathlib import Path
 
@@ -32,7 +41,7 @@ from model_export.network import GMFlow, GMFlowConfig
 from model_export.train import model_from_checkpoint
 from service.readout import READOUTS, check_readout
 
-OPSET = 17  # grid_sample needs >= 16
+OPSET = 17
 MANIFEST_VERSION = 1
 
 
@@ -85,7 +94,8 @@ def example_inputs(cfg: GMFlowConfig, batch: int = 2, seed: int = 0) -> tuple[to
 
 
 GFLOP_METHOD = ("torch.utils.flop_counter.FlopCounterMode on the exported modules at batch 1: convolutions and "
-                "matrix products, 2 FLOPs per multiply-add; element-wise ops, pooling and grid_sample not counted")
+                "matrix products (the correlation lookup's interpolation products among them), 2 FLOPs per "
+                "multiply-add; element-wise ops and pooling not counted")
 
 
 def count_gflop(model: GMFlow) -> dict:
@@ -117,6 +127,30 @@ def record_gflop(model_dir: Path) -> dict:
     manifest["gflop"] = count_gflop(model)
     manifest_path.write_text(json.dumps(manifest, indent=1))
     return manifest["gflop"]
+
+
+GRAPHS = ("encoder.onnx", "step.onnx")
+
+
+def regraph(model_dir: Path) -> dict:
+    """Export ``model_dir``'s graphs again from its checkpoint.pt (same weights, the network's
+    current code), keeping the manifest's readout, default iterations, name and score
+    calibration; the replaced graphs' digests and export go to ``regraphed_from``."""
+    manifest_path = model_dir / "manifest.json"
+    old = json.loads(manifest_path.read_text())
+    with tempfile.TemporaryDirectory(dir=model_dir, prefix=".regraph-") as tmp:
+        new = export(model_dir / "checkpoint.pt", Path(tmp), int(old["default_iterations"]),
+                     pose_readout=old.get("pose_readout", "head"))
+        for name in GRAPHS:
+            os.replace(Path(tmp) / name, model_dir / name)
+    new["name"] = old["name"]
+    if "score_calibration" in old:
+        new["score_calibration"] = old["score_calibration"]
+    new["sha256"] = {**old["sha256"], **new["sha256"]}  # files other than the graphs keep theirs
+    new["regraphed_from"] = {"git_revision": old.get("git_revision"), "exported_at": old.get("exported_at"),
+                             "sha256": {name: old["sha256"][name] for name in GRAPHS}}
+    manifest_path.write_text(json.dumps(new, indent=1))
+    return new
 
 
 def write_matmul_probe(path: Path) -> None:
@@ -246,6 +280,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path)
     parser.add_argument("--count-gflop", type=Path, default=None, metavar="MODEL_DIR",
                         help="only count MODEL_DIR's GFLOP (from its checkpoint.pt) and record them in its manifest")
+    parser.add_argument("--regraph", type=Path, default=None, metavar="MODEL_DIR",
+                        help="export MODEL_DIR's graphs again from its checkpoint.pt, keeping its manifest's "
+                             "readout, iterations and score calibration")
     parser.add_argument("--iterations", type=int, default=4, help="default iterations recorded in the manifest")
     parser.add_argument("--pose-readout", choices=READOUTS, default="head",
                         help="which pose each step reports (service.readout); measure with gmflow eval --pose-readout")
@@ -253,6 +290,10 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.count_gflop:
         print(json.dumps(record_gflop(args.count_gflop), indent=1))
+        return
+    if args.regraph:
+        manifest = regraph(args.regraph)
+        print(json.dumps({k: manifest[k] for k in ("name", "sha256", "regraphed_from")}, indent=1))
         return
     if args.checkpoint is None or args.out is None:
         parser.error("--checkpoint and --out are required (or --count-gflop MODEL_DIR)")

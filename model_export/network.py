@@ -200,47 +200,42 @@ def coarse_geometry(render_geometry: torch.Tensor) -> torch.Tensor:
 class CorrelationLookup(nn.Module):
     """Bilinear (2r+1)^2 window around each render pixel's target position, at every level.
 
-    The sampling grids of all levels come from one affine map of the centres (a single matrix
-    product, ``grid = centre @ W + b``) instead of a divide, add, scale and shift per level: in
-    onnxruntime each of those broadcasts over (B*h*w, 2r+1, 2r+1, 2) cost ~0.18 ms, about a
-    quarter of a step, while the product is ~0.02 ms."""
+    Bilinear sampling with zero padding is separable: a window sample at (x + dx, y + dy) is
+    sum_ij hat(y + dy - i) C[i, j] hat(x + dx - j), hat(t) = max(0, 1 - |t|).  So each level is
+    two small batched products, ``Wy @ C @ Wx^T`` with the (2r+1, h) and (2r+1, w) tent weights
+    of the window's rows and columns, equal to ``grid_sample(bilinear, zeros, align_corners)``
+    to float rounding (test_network).  Why not grid_sample: onnxruntime's CPU GridSample took
+    2.0 ms for the four levels at 128², a third of a step; the products take 0.9 ms."""
 
     def __init__(self, levels: int, radius: int) -> None:
         super().__init__()
         self.levels, self.radius = levels, radius
-        r = torch.arange(-radius, radius + 1, dtype=torch.float32)
-        dy, dx = torch.meshgrid(r, r, indexing="ij")
-        self.register_buffer("delta", torch.stack([dx, dy], dim=-1).reshape(-1), persistent=False)  # (K*2,) x,y
+        self.register_buffer("offsets", torch.arange(-radius, radius + 1, dtype=torch.float32), persistent=False)
 
     @property
     def out_dim(self) -> int:
         return self.levels * (2 * self.radius + 1) ** 2
 
-    def grid_map(self, sizes: list[tuple[int, int]]) -> tuple[torch.Tensor, torch.Tensor]:
-        """(W (2, L*K*2), b (L*K*2,)) taking a centre (x, y) in level-0 pixels to the normalised
-        grid_sample positions of every level: x / 2^l + dx, scaled to [-1, 1] (align_corners)."""
-        weights, biases = [], []
-        for level, (hl, wl) in enumerate(sizes):
-            scale = torch.tensor([2.0 / max(wl - 1, 1), 2.0 / max(hl - 1, 1)], device=self.delta.device)
-            per_axis = scale.repeat(self.delta.numel() // 2)  # (K*2,) alternating sx, sy
-            is_x = torch.arange(self.delta.numel(), device=self.delta.device) % 2 == 0
-            w = torch.stack([torch.where(is_x, per_axis, 0.0), torch.where(is_x, 0.0, per_axis)]) / 2 ** level
-            weights.append(w)
-            biases.append(self.delta * per_axis - 1.0)
-        return torch.cat(weights, dim=1), torch.cat(biases)
+    @staticmethod
+    def tent_weights(positions: torch.Tensor, taps: int) -> torch.Tensor:
+        """(N, K) sample positions along one axis -> (N, K, taps) linear-interpolation weights of
+        the taps 0 .. taps-1 (taps outside the map carry no weight: zero padding)."""
+        grid = torch.arange(taps, dtype=positions.dtype, device=positions.device)
+        return F.relu(1.0 - (positions.unsqueeze(-1) - grid).abs())
 
     def forward(self, pyramid: list[torch.Tensor], coords: torch.Tensor) -> torch.Tensor:
-        """coords (B, 2, h, w) target positions in coarse pixels -> (B, levels*(2r+1)^2, h, w)."""
+        """coords (B, 2, h, w) target positions in coarse pixels -> (B, levels*(2r+1)^2, h, w),
+        channels ordered (level, dy, dx) with dx fastest."""
         b, _, h, w = coords.shape
         k = 2 * self.radius + 1
-        centre = coords.permute(0, 2, 3, 1).reshape(b * h * w, 2)
-        weight, bias = self.grid_map([tuple(corr.shape[-2:]) for corr in pyramid])
-        grids = torch.addmm(bias, centre, weight)  # (B*h*w, L*K*2)
+        centre = coords.permute(0, 2, 3, 1).reshape(b * h * w, 2, 1)  # (N, xy, 1) level-0 pixels
         out = []
-        for level, corr in enumerate(pyramid):
-            grid = grids[:, level * k * k * 2:(level + 1) * k * k * 2].reshape(b * h * w, k, k, 2)
-            sampled = F.grid_sample(corr, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
-            out.append(sampled.view(b, h, w, -1))
+        for level, corr in enumerate(pyramid):  # corr (N, 1, h_l, w_l)
+            positions = centre / 2 ** level + self.offsets  # (N, xy, K) in level-l pixels
+            wx = self.tent_weights(positions[:, 0], corr.shape[-1])  # (N, K, w_l)
+            wy = self.tent_weights(positions[:, 1], corr.shape[-2])  # (N, K, h_l)
+            sampled = wy @ corr.squeeze(1) @ wx.transpose(1, 2)  # (N, K dy, K dx)
+            out.append(sampled.reshape(b, h, w, k * k))
         return torch.cat(out, dim=-1).permute(0, 3, 1, 2)
 
 

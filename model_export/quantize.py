@@ -8,8 +8,9 @@ Calibration: the served loop (``service.pipeline.RefinementLoop`` at the model's
 with the float32 graphs on ``--samples`` samples taken evenly from the training-split folders;
 every encoder feed and every step feed it makes is recorded, and onnxruntime's static quantiser
 reads them (QDQ format, per-channel int8 weights, uint8 activations, MinMax ranges).  Only
-Conv and MatMul are quantised: they are where the arithmetic is; the correlation lookups
-(grid_sample), the normalisations and the pose head's outputs stay float32.
+Conv and MatMul are quantised: they are where the arithmetic is; the correlation lookups (their
+MatMuls are interpolation with tent weights, not learned arithmetic), the normalisations and the
+pose head's outputs stay float32.
 
 The output is a model folder like any other: the int8 graphs, the manifest (their sha256, the
 source folder's GFLOP and a ``quantization`` record of how they were made) and the source's
@@ -87,12 +88,21 @@ class FeedReader:
         pass
 
 
+def lookup_nodes(graph: Path) -> list[str]:
+    """Names of the correlation lookup's nodes (model_export.network.CorrelationLookup, exported
+    under ``/lookup/``): its products sample the correlation and must stay float32."""
+    import onnx  # noqa: PLC0415
+
+    return [node.name for node in onnx.load(str(graph)).graph.node if "/lookup/" in node.name]
+
+
 def quantize_graph(source: Path, out: Path, feeds: list[dict[str, np.ndarray]]) -> None:
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static  # noqa: PLC0415
 
     quantize_static(str(source), str(out), FeedReader(feeds), quant_format=QuantFormat.QDQ,
-                    op_types_to_quantize=["Conv", "MatMul"], per_channel=True, activation_type=QuantType.QUInt8,
-                    weight_type=QuantType.QInt8, calibrate_method=CalibrationMethod.MinMax)
+                    op_types_to_quantize=["Conv", "MatMul"], nodes_to_exclude=lookup_nodes(source), per_channel=True,
+                    activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                    calibrate_method=CalibrationMethod.MinMax)
 
 
 def time_graphs(a_dir: Path, b_dir: Path, feeds: dict[str, dict[str, np.ndarray]], repeats: int = 40) -> dict:

@@ -155,3 +155,39 @@ def test_export_with_benchmark_records_its_figures(exported, tmp_path):
     figures = manifest["benchmark"]
     assert figures["batch"] == 1
     assert figures["encode_ms_median"] > 0 and figures["step_ms_median"] > 0
+
+
+def test_regraph_replaces_the_graphs_and_keeps_what_the_folder_added(exported, tmp_path):
+    import json  # noqa: PLC0415
+
+    from model_export.export import regraph  # noqa: PLC0415
+
+    checkpoint, out, _ = exported
+    folder = shutil.copytree(out, tmp_path / "shipped")
+    shutil.copy(checkpoint, folder / "checkpoint.pt")
+    (folder / "notes.json").write_text("{}")
+    manifest = json.loads((folder / "manifest.json").read_text())
+    old_digests = dict(manifest["sha256"])
+    manifest |= {"name": "kept-name", "pose_readout": "flow_pnp_visible", "default_iterations": 3}
+    manifest["sha256"]["notes.json"] = _sha256(folder / "notes.json")
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    (folder / "step.onnx").write_bytes(b"stale")  # what regraph must replace
+
+    new = regraph(folder)
+    assert (new["name"], new["pose_readout"], new["default_iterations"]) == ("kept-name", "flow_pnp_visible", 3)
+    assert new["sha256"]["notes.json"] == manifest["sha256"]["notes.json"]
+    assert new["regraphed_from"]["sha256"] == old_digests  # the graphs it replaced, as the manifest named them
+    assert (folder / "step.onnx").read_bytes() != b"stale"
+    assert not list(folder.glob(".regraph-*"))  # the scratch export is gone
+    model = OnnxRefinerModel(folder, intra_op_threads=1)  # every sha256 in the manifest checks
+    reference = OnnxRefinerModel(out, intra_op_threads=1)
+    s = model.spec.input_size
+    rng = np.random.default_rng(0)
+    image = rng.uniform(0, 255, (1, 3, s, s)).astype(np.float32)
+    geometry = np.zeros((1, 2, s, s), np.float32)
+    geometry[:, 0, s // 4: 3 * s // 4, s // 4: 3 * s // 4] = 1.0
+    state = reference.encode(image, np.roll(image, 2, axis=3), geometry)
+    flow = rng.normal(0, 1, (1, 2, s // 8, s // 8)).astype(np.float32)
+    got, want = model.run_step(state, flow), reference.run_step(state, flow)
+    for name in want:
+        np.testing.assert_allclose(got[name], want[name], rtol=1e-4, atol=1e-5)

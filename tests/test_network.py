@@ -459,3 +459,28 @@ def test_training_device_is_checked_by_name():
             resolve_device("cuda")
     with pytest.raises(ValueError, match="--device: expected auto, cpu or cuda"):
         resolve_device("tpu")
+
+
+def test_separable_lookup_equals_grid_sample(cfg, coarse):
+    """The lookup's tent-weight products against grid_sample's bilinear, zero-padded sampling
+    (the formulation it replaced), including windows that reach past the map's edges."""
+    import torch.nn.functional as F  # noqa: PLC0415
+
+    g = torch.Generator().manual_seed(5)
+    pyramid = net.correlation_pyramid(torch.randn(BATCH, cfg.feature_dim, coarse, coarse, generator=g),
+                                      torch.randn(BATCH, cfg.feature_dim, coarse, coarse, generator=g),
+                                      cfg.corr_levels)
+    coords = torch.rand(BATCH, 2, coarse, coarse, generator=g) * (coarse + 6) - 3  # some centres outside the map
+    lookup = net.CorrelationLookup(cfg.corr_levels, cfg.corr_radius)
+    out = lookup(pyramid, coords)
+    r, k = cfg.corr_radius, 2 * cfg.corr_radius + 1
+    offsets = torch.arange(-r, r + 1, dtype=torch.float32)
+    dy, dx = torch.meshgrid(offsets, offsets, indexing="ij")
+    centre = coords.permute(0, 2, 3, 1).reshape(-1, 1, 1, 2)
+    for level, corr in enumerate(pyramid):
+        h, w = corr.shape[-2:]
+        positions = centre / 2 ** level + torch.stack([dx, dy], dim=-1)  # (N, K, K, xy) level pixels
+        grid = positions / torch.tensor([max(w - 1, 1), max(h - 1, 1)]) * 2 - 1
+        want = F.grid_sample(corr, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+        got = out[:, level * k * k:(level + 1) * k * k].permute(0, 2, 3, 1).reshape(-1, 1, k, k)
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)

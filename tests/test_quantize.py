@@ -47,6 +47,17 @@ def test_the_int8_folder_is_a_model_folder_with_int8_weights(int8_folder):
     assert model.spec.step_inputs == OnnxRefinerModel(model_dir(), intra_op_threads=1).spec.step_inputs
 
 
+def test_the_correlation_lookup_stays_float32(int8_folder):
+    """The lookup's MatMuls interpolate the correlation: none of their inputs is dequantised."""
+    out, _ = int8_folder
+    graph = onnx.load(str(out / "step.onnx")).graph
+    producer = {output: node for node in graph.node for output in node.output}
+    lookup = [node for node in graph.node if "/lookup/" in node.name and node.op_type == "MatMul"]
+    assert lookup, "the step graph has no lookup MatMuls"
+    for node in lookup:
+        assert all(producer.get(i) is None or producer[i].op_type != "DequantizeLinear" for i in node.input), node.name
+
+
 def test_int8_refines_close_to_float32(int8_folder, train_set):
     data = load_benchmark(train_set)
     loops = [RefinementLoop(OnnxRefinerModel(folder, intra_op_threads=1)) for folder in (model_dir(), int8_folder[0])]
