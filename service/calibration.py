@@ -27,6 +27,7 @@ that fails its check does.
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import math
@@ -104,14 +105,24 @@ class LogisticHead:
         """Indices of the head's features in FEATURE_NAMES."""
         return np.array([FEATURE_NAMES.index(n) for n in self.features], dtype=np.intp)
 
-    def basis(self, features: np.ndarray) -> np.ndarray:
-        """(..., len(features)) the head's features -> (..., basis size)."""
-        z = (np.asarray(features, dtype=np.float64) - self.mean) / self.scale
-        columns = []
+    @functools.cached_property
+    def _basis_columns(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per basis column, in the weights' order (each feature, then its hinges): the feature
+        it reads, the knot subtracted (0 for the feature itself) and whether it is a hinge."""
+        source, knot, hinge = [], [], []
         for j, knots in enumerate(self.knots):
-            columns.append(z[..., j])
-            columns.extend(np.maximum(z[..., j] - k, 0.0) for k in knots)
-        return np.stack(columns, axis=-1)
+            source += [j] * (1 + len(knots))
+            knot += [0.0, *knots]
+            hinge += [False] + [True] * len(knots)
+        return np.array(source, np.intp), np.array(knot, np.float64), np.array(hinge)
+
+    def basis(self, features: np.ndarray) -> np.ndarray:
+        """(..., len(features)) the head's features -> (..., basis size).  One gather and one
+        subtraction rather than a column per hinge: per object the heads are on the request path."""
+        z = (np.asarray(features, dtype=np.float64) - self.mean) / self.scale
+        source, knot, hinge = self._basis_columns
+        shifted = z[..., source] - knot
+        return np.where(hinge, np.maximum(shifted, 0.0), shifted)
 
     def logistic(self, features: np.ndarray) -> np.ndarray:
         logit = self.basis(features) @ self.weights + self.bias
