@@ -13,9 +13,10 @@ MatMuls are interpolation with tent weights, not learned arithmetic), the normal
 pose head's outputs stay float32.
 
 The output is a model folder like any other: the int8 graphs, the manifest (their sha256, the
-source folder's GFLOP and a ``quantization`` record of how they were made) and the source's
-checkpoint and score calibration copied.  The calibration was fitted on the float32 model's
-outputs: an int8 model that ships as a default gets its own (``python -m model_export.calibrate``).
+source folder's GFLOP, its checkpoint's path and sha256, and a ``quantization`` record of how
+they were made) and the source's score calibration copied.  That calibration was fitted on the
+float32 model's outputs: an int8 model that ships gets its own (``python -m model_export.calibrate``
+with ``--model`` the int8 folder; ``models/gmflow-small-int8`` has).
 Finally the float32 and int8 graphs are timed at batch 1, runs alternated, and the times printed.
 """
 
@@ -34,7 +35,7 @@ from model_export.evaluation.shards import load_benchmark
 from service.model import OnnxRefinerModel
 from service.pipeline import RefinementLoop, RefineTarget, prepare_rendered
 
-COPIED = ("checkpoint.pt", "score_calibration.json")
+COPIED = ("score_calibration.json",)  # the checkpoint stays in the source folder (its manifest entry names it there)
 
 
 class RecordingModel:
@@ -141,6 +142,8 @@ def quantize_folder(model_dir: Path, data_dirs: list[str], samples: int, out: Pa
             shutil.copy2(model_dir / name, out / name)
     manifest = json.loads((model_dir / "manifest.json").read_text())
     manifest.pop("benchmark", None)  # the float32 graphs' times
+    if "source_checkpoint" in manifest:  # the weights the graphs came from, in the float32 folder
+        manifest["source_checkpoint"]["file"] = str(model_dir / manifest["source_checkpoint"]["file"])
     # the copied score calibration keeps its entry; the graphs get theirs
     sha256 = {**manifest["sha256"], **{name: _sha256(out / name) for name in ("encoder.onnx", "step.onnx")}}
     manifest.update(name=out.name, sha256=sha256,

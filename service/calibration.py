@@ -100,7 +100,7 @@ class LogisticHead:
     iso_x: np.ndarray
     iso_y: np.ndarray
 
-    @property
+    @functools.cached_property
     def columns(self) -> np.ndarray:
         """Indices of the head's features in FEATURE_NAMES."""
         return np.array([FEATURE_NAMES.index(n) for n in self.features], dtype=np.intp)

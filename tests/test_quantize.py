@@ -4,7 +4,10 @@ close to the float32 model."""
 
 from __future__ import annotations
 
+import hashlib
 import json
+from pathlib import Path
+
 import numpy as np
 import onnx
 import pytest
@@ -40,6 +43,10 @@ def test_the_int8_folder_is_a_model_folder_with_int8_weights(int8_folder):
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["quantization"]["calibration"]["encoder_feeds"] == SAMPLES
     assert manifest["gflop"] == json.loads((model_dir() / "manifest.json").read_text())["gflop"]
+    # the weights' source is named where it is, not copied
+    assert not (out / "checkpoint.pt").exists()
+    source = manifest["source_checkpoint"]
+    assert hashlib.sha256(Path(source["file"]).read_bytes()).hexdigest() == source["sha256"]
     for graph in ("encoder", "step"):
         initializers = onnx.load(str(out / f"{graph}.onnx")).graph.initializer
         assert any(t.data_type == onnx.TensorProto.INT8 for t in initializers), graph
@@ -71,3 +78,17 @@ def test_int8_refines_close_to_float32(int8_folder, train_set):
         differ.append(np.linalg.norm(fp32[:3, 3] - int8[:3, 3]))
     # the two agree far better than either moved from the start
     assert np.median(differ) < 0.25 * np.median(moved)
+
+
+def test_the_shipped_int8_folder_serves_with_its_own_score_calibration():
+    """models/gmflow-small-int8 (the opt-in int8 model): the service's loader opens it (sha256
+    checked), its graphs hold int8 weights, and its score calibration is its own, not the
+    float32 folder's copy."""
+    folder = model_dir().parent / "gmflow-small-int8"
+    model = OnnxRefinerModel(folder, intra_op_threads=1)
+    assert model.score_calibration is not None
+    own = json.loads((folder / "manifest.json").read_text())["sha256"]["score_calibration.json"]
+    float32 = json.loads((model_dir() / "manifest.json").read_text())["sha256"]["score_calibration.json"]
+    assert own != float32
+    initializers = onnx.load(str(folder / "step.onnx")).graph.initializer
+    assert any(t.data_type == onnx.TensorProto.INT8 for t in initializers)
