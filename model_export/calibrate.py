@@ -46,7 +46,9 @@ from model_export.evaluation.calibration import (calibration_markdown, calibrati
                                                  expected_calibration_error, plot_reliability)
 from model_export.evaluation.report import VISIBILITY_BINS, WORSE_MARGIN_D, auroc, visibility_masks
 from model_export.textures import APPEARANCE_CLASSES
+from model_export.evaluation.objects import GeneratedObjects, ProceduralObjects
 from model_export.evaluation.shards import load_benchmark
+from model_export.evaluation.templates import BenchmarkTemplates
 from service import metrics
 from service.calibration import (CALIBRATED_KIND, CALIBRATION_FILE, CONSISTENCY_KIND, HEADS, Assessment,
                                  CalibratedScorer, LogisticHead, ScoreCalibration, Scorer)
@@ -82,16 +84,20 @@ class RecordingScorer(Scorer):
 
 def extract(model_dir: str, data_dirs: list[str], iterations: int = 0, threads: int = 1, batch_size: int = 8,
             limit: int = 0, decoys: int = 0, samples: bool = True, noise_decoys: bool = False,
-            progress: bool = True) -> dict[str, np.ndarray]:
+            progress: bool = True, pose_readout: str = "", templates_dir: str = "") -> dict[str, np.ndarray]:
     """The feature table of ``data_dirs`` (shard folders, concatenated): one row per sample, and
     per folder ``decoys`` rows whose target crop is another sample's, or with ``noise_decoys``
     uniform noise (the object is not where the pose puts it: a detector's false positive, an
     object gone, a covered lens), which are wrong whatever the refinement returns (``decoy``
-    set; the ADD(-S) columns are infinite there); without ``samples``, the decoys only."""
+    set; the ADD(-S) columns are infinite there); without ``samples``, the decoys only.
+    ``pose_readout`` (default: the manifest's) is the readout the table is for; one that aligns
+    the contour gets each shape's templates built as the evaluation builds them, kept in
+    ``templates_dir`` where given so that later tables of the same shapes (the decoys) reuse them."""
     model = OnnxRefinerModel(model_dir, intra_op_threads=threads)
     iterations = iterations or model.spec.default_iterations
     scorer = RecordingScorer()
-    loop = RefinementLoop(model, scorer=scorer)
+    loop = RefinementLoop(model, pose_readout or None, scorer=scorer)
+    templates = None
     rows: dict[str, list] = {k: [] for k in ("add_initial", "add_refined", "diameter", "visib", "appearance",
                                              "symmetric", "source", "index", "decoy")}
     for source, folder in enumerate(data_dirs):
@@ -103,6 +109,12 @@ def extract(model_dir: str, data_dirs: list[str], iterations: int = 0, threads: 
         pairs = [(i, i) for i in range(n) if samples] + [(i, NOISE if noise_decoys else (i + n // 2) % n)
                                                          for i in range(min(decoys, n))]
         noise = np.random.default_rng(source)
+        if loop.readout.needs_contour_templates:
+            if templates is not None:
+                templates.close()
+            templates = BenchmarkTemplates(GeneratedObjects() if "generator" in data else ProceduralObjects(),
+                                           templates_dir)
+        contour = (lambda i: templates.get(int(data["shape_seed"][i]))) if templates is not None else (lambda i: None)
         for start in tqdm(range(0, len(pairs), batch_size), desc=f"features {Path(folder).name}", disable=not progress):
             batch = pairs[start:start + batch_size]
             prepared = [prepare_rendered(RefineTarget(str(int(data["shape_seed"][i])),
@@ -111,7 +123,7 @@ def extract(model_dir: str, data_dirs: list[str], iterations: int = 0, threads: 
                                          data["K_crop"][i].astype(np.float64),
                                          noise.integers(0, 256, data["target"].shape[1:], dtype=np.uint8)
                                          if seen == NOISE else data["target"][seen], data["source"][i],
-                                         data["source_depth"][i]) for i, seen in batch]
+                                         data["source_depth"][i], contour_templates=contour(i)) for i, seen in batch]
             results, _, _ = loop.iterate(prepared, iterations)
             for (i, seen), r in zip(batch, results):
                 gt, pts = data["pose_gt"][i].astype(np.float64), data["points"][i].astype(np.float64)
@@ -126,6 +138,8 @@ def extract(model_dir: str, data_dirs: list[str], iterations: int = 0, threads: 
                 rows["source"].append(source)
                 rows["index"].append(i)
                 rows["decoy"].append(decoy)
+    if templates is not None:
+        templates.close()
     table = {k: np.asarray(v) for k, v in rows.items()}
     table["features"] = np.stack(scorer.features)
     table["feature_names"] = np.array(FEATURE_NAMES)
@@ -500,6 +514,8 @@ def main(argv: list[str] | None = None) -> None:
                    help="per folder, samples also refined against another sample's crop (the object absent)")
     f.add_argument("--decoys-only", action="store_true", help="record the decoys alone")
     f.add_argument("--noise-decoys", action="store_true", help="decoys see uniform noise, not another sample's crop")
+    f.add_argument("--pose-readout", default="", help="the readout the table is for (default: the manifest's)")
+    f.add_argument("--templates", default="", help="folder keeping the contour readout's per-shape templates")
     g = sub.add_parser("fit", help="fit score_calibration.json from feature tables")
     g.add_argument("--model", default="models/gmflow-small")
     g.add_argument("--features", required=True, help="comma-separated feature tables to fit on")
@@ -521,7 +537,8 @@ def main(argv: list[str] | None = None) -> None:
         return
     if args.command == "features":
         table = extract(args.model, args.data.split(","), args.iterations, args.threads, args.batch_size, args.limit,
-                        args.decoys, not args.decoys_only, args.noise_decoys)
+                        args.decoys, not args.decoys_only, args.noise_decoys, pose_readout=args.pose_readout,
+                        templates_dir=args.templates)
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         np.savez_compressed(args.out, **table)
         print(f"wrote {args.out}: {len(table['diameter'])} samples")

@@ -191,3 +191,29 @@ def test_a_malformed_calibration_keeps_the_server_from_starting(shipped_model_di
     (model_dir / "manifest.json").write_text(json.dumps(manifest))
     code, log = _exit_of(model_dir)
     assert code != 0 and "heads.correct.weights" in log, log
+
+
+def test_feature_tables_for_the_contour_readout_build_and_keep_its_templates(shipped_model_dir, tmp_path):
+    """``calibrate features --pose-readout flow_pnp_visible_aligned_contour``: the table is for
+    that readout, its contour stage ran on each shape's templates, which a later table of the
+    same shapes (the decoys) reads back instead of building them again."""
+    from model_export.calibrate import extract  # noqa: PLC0415
+    from model_export.synth import SynthConfig, write_shard  # noqa: PLC0415
+
+    shards = tmp_path / "train-tiny"
+    shards.mkdir()
+    size = json.loads((shipped_model_dir / "manifest.json").read_text())["input_size"]
+    write_shard((SynthConfig(num_shapes=2, crop_size=size), 63, 0, 3, str(shards), False))
+    templates = tmp_path / "templates"
+    readout = "flow_pnp_visible_aligned_contour"
+    table = extract(str(shipped_model_dir), [str(shards)], progress=False, pose_readout=readout,
+                    templates_dir=str(templates))
+    assert str(table["pose_readout"]) == readout and len(table["diameter"]) == 3
+    assert np.isfinite(table["features"]).all()
+    built = sorted(templates.iterdir())
+    assert 1 <= len(built) <= 2  # one file per shape the samples drew
+    stamps = {p: p.stat().st_mtime_ns for p in built}
+    decoys = extract(str(shipped_model_dir), [str(shards)], progress=False, decoys=2, samples=False,
+                     pose_readout=readout, templates_dir=str(templates))
+    assert decoys["decoy"].all() and len(decoys["decoy"]) == 2
+    assert {p: p.stat().st_mtime_ns for p in sorted(templates.iterdir())} == stamps  # read back, not rebuilt
