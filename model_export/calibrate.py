@@ -45,8 +45,8 @@ from tqdm import tqdm
 from model_export.evaluation.calibration import (calibration_markdown, calibration_summary,
                                                  expected_calibration_error, plot_reliability)
 from model_export.evaluation.report import VISIBILITY_BINS, WORSE_MARGIN_D, auroc, visibility_masks
-from model_export.textures import APPEARANCE_CLASSES
 from model_export.evaluation.objects import GeneratedObjects, ProceduralObjects
+from model_export.textures import APPEARANCE_CLASSES
 from model_export.evaluation.shards import load_benchmark
 from model_export.evaluation.templates import BenchmarkTemplates
 from service import metrics
