@@ -113,9 +113,10 @@ def main(argv: list[str] | None = None) -> None:
     for v in names:
         print(f"{v:22s}" + "".join(f"{100 * correct[v][m].mean():14.1f}" if m.any() else f"{'-':>14s}"
                                    for m in groups.values()))
+    shipped = correct["aligned (shipped)"]
     for name, s in chosen.items():
-        print(f"{name}: s != 1 on {100 * np.mean(s != 1.0):.0f} % of samples; gained {int((correct[name] & ~correct['aligned (shipped)']).sum())}, "
-              f"lost {int((~correct[name] & correct['aligned (shipped)']).sum())}")
+        gained, lost = int((correct[name] & ~shipped).sum()), int((~correct[name] & shipped).sum())
+        print(f"{name}: s != 1 on {100 * np.mean(s != 1.0):.0f} % of samples; gained {gained}, lost {lost}")
 
 
 if __name__ == "__main__":
