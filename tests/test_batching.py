@@ -139,20 +139,32 @@ def test_a_call_whose_deadline_passes_while_it_waits_leaves_the_queue(model, dem
         renderers.close()
 
 
-def test_a_server_with_batching_answers_concurrent_calls_and_reports_its_batches(shipped_model_dir, scenes, alone):
-    with ServerProcess("--max-batch", "8", "--max-batch-delay-ms", "100", model=shipped_model_dir, workers=CALLS,
-                       ort_threads=2) as proc:
+def _served_poses(shipped_model_dir, scenes, *flags: str):
+    """The poses a server with ``flags`` returns for ``scenes``, called concurrently, and its metrics."""
+    with ServerProcess(*flags, model=shipped_model_dir, workers=CALLS, ort_threads=2) as proc:
         with proc.channel() as channel:
             stub = pb_grpc.PoseRefinerStub(channel)
             with ThreadPoolExecutor(CALLS) as pool:
                 responses = list(pool.map(lambda s: stub.RefinePose(refine_request(s, iterations=ITERATIONS),
                                                                      timeout=60), scenes))
         metrics = scrape_metrics(proc.metrics_url)
-    for response, expected in zip(responses, alone):
+    poses = []
+    for response in responses:
         pose = np.eye(4)
         pose[:3, :3] = np.reshape(response.pose.rotation, (3, 3))
         pose[:3, 3] = response.pose.translation
-        _close_poses(pose, expected[0].pose)
+        poses.append(pose)
+    return poses, metrics
+
+
+def test_a_server_with_batching_answers_concurrent_calls_and_reports_its_batches(shipped_model_dir, scenes):
+    """Against the same server unbatched: the request path (the pose through the proto and its
+    orthonormalisation) changes the inputs by rounding, which a refinement near a RANSAC or an
+    alignment decision can turn into a different result; batching must change nothing more."""
+    unbatched, _ = _served_poses(shipped_model_dir, scenes, "--max-batch", "1")
+    batched, metrics = _served_poses(shipped_model_dir, scenes, "--max-batch", "8", "--max-batch-delay-ms", "100")
+    for pose, expected in zip(batched, unbatched):
+        _close_poses(pose, expected)
     assert metrics.value("gmflow_batch_calls_count") >= 1
     assert metrics.value("gmflow_batch_calls_sum") == CALLS
     assert metrics.value("gmflow_batch_objects_count") < CALLS  # some calls shared a batch
