@@ -51,7 +51,8 @@ from model_export.evaluation.shards import load_benchmark
 from model_export.evaluation.templates import BenchmarkTemplates
 from service import metrics
 from service.calibration import (CALIBRATED_KIND, CALIBRATION_FILE, CONSISTENCY_KIND, HEADS, Assessment,
-                                 CalibratedScorer, LogisticHead, ScoreCalibration, Scorer)
+                                 CalibratedScorer, LogisticHead, ScoreCalibration, Scorer, basis_columns,
+                                 hinge_basis)
 from service.model import OnnxRefinerModel
 from service.pipeline import RefinementLoop, RefineTarget, prepare_rendered
 from service.score_features import FEATURE_NAMES, POSE_FEATURES, ScoreInputs, score_features
@@ -178,14 +179,6 @@ class Labels:
 # ----------------------------------------------------------------------------- fitting
 
 
-def _basis(z: np.ndarray, knots: list[list[float]]) -> np.ndarray:
-    columns = []
-    for j, ks in enumerate(knots):
-        columns.append(z[:, j])
-        columns.extend(np.maximum(z[:, j] - k, 0.0) for k in ks)
-    return np.stack(columns, axis=1)
-
-
 def fit_logistic(x: np.ndarray, y: np.ndarray,
                  l2: float = DEFAULT_L2) -> tuple[np.ndarray, np.ndarray, list, np.ndarray, float]:
     """(mean, scale, knots, weights, bias) of an L2-regularised logistic regression on the
@@ -194,7 +187,7 @@ def fit_logistic(x: np.ndarray, y: np.ndarray,
     scale = np.maximum(x.std(axis=0), 1e-6)
     z = (x - mean) / scale
     knots = [sorted({round(float(q), 4) for q in np.quantile(z[:, j], KNOT_QUANTILES)}) for j in range(x.shape[1])]
-    basis = _basis(z, knots)
+    basis = hinge_basis(z, basis_columns(knots))  # the serving side's basis, so fit and serve agree
     target = y.astype(np.float64)
 
     def loss(params: np.ndarray) -> tuple[float, np.ndarray]:

@@ -83,6 +83,31 @@ class ConsistencyScorer(Scorer):
                           inputs.initial_consistency_score)
 
 
+BasisColumns = tuple[np.ndarray, np.ndarray, np.ndarray]
+
+
+def basis_columns(knots) -> BasisColumns:
+    """Per basis column of hinge knots (one sequence per feature), in the weights' order (each
+    feature, then its hinges): the feature it reads, the knot subtracted (0 for the feature
+    itself) and whether it is a hinge."""
+    source, knot, hinge = [], [], []
+    for j, feature_knots in enumerate(knots):
+        source += [j] * (1 + len(feature_knots))
+        knot += [0.0, *feature_knots]
+        hinge += [False] + [True] * len(feature_knots)
+    return np.array(source, np.intp), np.array(knot, np.float64), np.array(hinge)
+
+
+def hinge_basis(z: np.ndarray, columns: BasisColumns) -> np.ndarray:
+    """(..., features) standardised features -> (..., basis size): each feature and max(0, z - k)
+    at its knots.  One gather and one subtraction rather than a column per hinge: per object the
+    heads are on the request path."""
+    source, knot, hinge = columns
+    shifted = z[..., source] - knot
+    # row-major like the column stack it replaced, so that products with it sum in the same order
+    return np.ascontiguousarray(np.where(hinge, np.maximum(shifted, 0.0), shifted))
+
+
 @dataclass(frozen=True)
 class LogisticHead:
     """P(event | features) = isotonic(sigmoid(w . basis(z) + b)), z the head's ``features``
@@ -106,23 +131,12 @@ class LogisticHead:
         return np.array([FEATURE_NAMES.index(n) for n in self.features], dtype=np.intp)
 
     @functools.cached_property
-    def _basis_columns(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Per basis column, in the weights' order (each feature, then its hinges): the feature
-        it reads, the knot subtracted (0 for the feature itself) and whether it is a hinge."""
-        source, knot, hinge = [], [], []
-        for j, knots in enumerate(self.knots):
-            source += [j] * (1 + len(knots))
-            knot += [0.0, *knots]
-            hinge += [False] + [True] * len(knots)
-        return np.array(source, np.intp), np.array(knot, np.float64), np.array(hinge)
+    def _basis_columns(self) -> BasisColumns:
+        return basis_columns(self.knots)
 
     def basis(self, features: np.ndarray) -> np.ndarray:
-        """(..., len(features)) the head's features -> (..., basis size).  One gather and one
-        subtraction rather than a column per hinge: per object the heads are on the request path."""
-        z = (np.asarray(features, dtype=np.float64) - self.mean) / self.scale
-        source, knot, hinge = self._basis_columns
-        shifted = z[..., source] - knot
-        return np.where(hinge, np.maximum(shifted, 0.0), shifted)
+        """(..., len(features)) the head's features -> (..., basis size)."""
+        return hinge_basis((np.asarray(features, dtype=np.float64) - self.mean) / self.scale, self._basis_columns)
 
     def logistic(self, features: np.ndarray) -> np.ndarray:
         logit = self.basis(features) @ self.weights + self.bias

@@ -1,14 +1,19 @@
-"""What the probe scripts under ``research/probes/`` share: their flags, the loop they probe and
-their recall table."""
+"""What the probe scripts under ``research/probes/`` share: their flags, the loop they probe, the
+cache of its outputs and their recall tables."""
 
 from __future__ import annotations
 
 import argparse
+import os
+from typing import Callable
 
 import numpy as np
 
 from model_export.evaluation.report import visibility_masks
+from model_export.textures import APPEARANCE_CLASSES
 from service import geometry as geo
+
+FLAT_CHROMA_STD = 0.01  # v1 renders: a flat-coloured object's chromaticity barely varies
 
 
 def probe_parser(doc: str) -> argparse.ArgumentParser:
@@ -51,4 +56,38 @@ def recall_table(correct: dict[str, np.ndarray], visib_fract: np.ndarray, label_
     for variant, ok in correct.items():
         lines.append(f"{variant:{label_width}s}"
                      + "".join(f"{100 * ok[m].mean():14.1f}" if m.any() else f"{'-':>14s}" for _, m in masks))
+    return lines
+
+
+def cached_outputs(path: str, compute: Callable[[], dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    """The arrays in ``path`` (.npz) where it exists, else ``compute()``'s, written there first:
+    a probe runs the network once per sample and reruns its variants from the file."""
+    if os.path.exists(path):
+        return dict(np.load(path))
+    out = compute()
+    np.savez(path, **out)
+    return out
+
+
+def appearance_groups(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Sample masks by appearance: v2 sets by their ``appearance_class``, v1 sets flat-coloured
+    or not from the render's colour spread."""
+    if "appearance_class" in data:
+        cls = data["appearance_class"].astype(int)
+        return {name: cls == c for c, name in enumerate(APPEARANCE_CLASSES)}
+    flat = np.zeros(len(data["diameter"]), bool)
+    for i, (rgb, depth) in enumerate(zip(data["source"], data["source_depth"])):
+        colours = rgb[depth > 0].astype(np.float64) + 1.0
+        chroma = colours / colours.sum(axis=1, keepdims=True)
+        flat[i] = chroma.std(axis=0).max() < FLAT_CHROMA_STD
+    return {"flat": flat, "textured": ~flat}
+
+
+def appearance_table(correct: dict[str, np.ndarray], groups: dict[str, np.ndarray], label_width: int) -> list[str]:
+    """:func:`recall_table`'s lines with ``groups`` (e.g. :func:`appearance_groups`) as columns."""
+    lines = [f"{'':{label_width}s}" + "".join(f"{g:>14s}" for g in groups),
+             f"{'samples':{label_width}s}" + "".join(f"{int(m.sum()):14d}" for m in groups.values())]
+    for variant, ok in correct.items():
+        lines.append(f"{variant:{label_width}s}"
+                     + "".join(f"{100 * ok[m].mean():14.1f}" if m.any() else f"{'-':>14s}" for m in groups.values()))
     return lines

@@ -18,7 +18,6 @@ never on the benchmarks.
 from __future__ import annotations
 
 import json
-import os
 import time
 from dataclasses import fields, replace
 
@@ -26,18 +25,15 @@ import numpy as np
 from tqdm import tqdm
 
 from model_export.evaluation.objects import GeneratedObjects, ProceduralObjects
-from model_export.evaluation.probes import head_driven_steps, probe_parser, recall_table
+from model_export.evaluation.probes import (appearance_groups, appearance_table, cached_outputs, head_driven_steps,
+                                            probe_parser, recall_table)
 from model_export.evaluation.refiners import OnnxGMFlow
 from model_export.evaluation.shards import load_benchmark
 from model_export.evaluation.templates import BenchmarkTemplates
-from model_export.textures import APPEARANCE_CLASSES
 from service import metrics
 from service.contour import ContourConfig
 from service.contour_stage import ContourStage, StageConfig
 from service.readout import make_readout
-
-FLAT_CHROMA_STD = 0.01  # v1 renders: a flat-coloured object's chromaticity barely varies
-
 
 def network_outputs(args, data) -> dict[str, np.ndarray]:
     """Per sample after ``--iterations`` steps: the head's pose, the fit, the shipped aligned
@@ -61,18 +57,6 @@ def network_outputs(args, data) -> dict[str, np.ndarray]:
             out["confirmed"][i, :len(reading.confirmed)] = reading.confirmed
             out["rendered_cells"][i] = len(reading.confirmed)
     return out
-
-
-def appearance_groups(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    if "appearance_class" in data:
-        cls = data["appearance_class"].astype(int)
-        return {name: cls == c for c, name in enumerate(APPEARANCE_CLASSES)}
-    flat = np.zeros(len(data["diameter"]), bool)
-    for i, (rgb, depth) in enumerate(zip(data["source"], data["source_depth"])):
-        colours = rgb[depth > 0].astype(np.float64) + 1.0
-        chroma = colours / colours.sum(axis=1, keepdims=True)
-        flat[i] = chroma.std(axis=0).max() < FLAT_CHROMA_STD
-    return {"flat": flat, "textured": ~flat}
 
 
 def parse_variants(specs: list[str]) -> dict[str, StageConfig]:
@@ -106,11 +90,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
 
     data = load_benchmark(args.data, args.limit)
-    if os.path.exists(args.cache):
-        cache = dict(np.load(args.cache))
-    else:
-        cache = network_outputs(args, data)
-        np.savez(args.cache, **cache)
+    cache = cached_outputs(args.cache, lambda: network_outputs(args, data))
     objects = GeneratedObjects() if "generator" in data else ProceduralObjects()
     store = BenchmarkTemplates(objects, args.templates, max_objects=8, subdivisions=args.subdivisions)
     runner = OnnxGMFlow(args.model, 1, pose_readout="head")
@@ -141,12 +121,7 @@ def main(argv: list[str] | None = None) -> None:
     print("ADD(-S)-0.1d recall (%) by visible fraction")
     print("\n".join(recall_table(correct, data["visib_fract"], 26)))
     print("by appearance")
-    groups = appearance_groups(data)
-    print(f"{'':26s}" + "".join(f"{g:>14s}" for g in groups))
-    print(f"{'samples':26s}" + "".join(f"{int(m.sum()):14d}" for m in groups.values()))
-    for v in names:
-        print(f"{v:26s}" + "".join(f"{100 * correct[v][m].mean():14.1f}" if m.any() else f"{'-':>14s}"
-                                   for m in groups.values()))
+    print("\n".join(appearance_table(correct, appearance_groups(data), 26)))
     for name, s in seconds.items():
         print(f"{name}: contour stage per object (this process) median {1e3 * np.median(s):.1f} ms, "
               f"p90 {1e3 * np.percentile(s, 90):.1f} ms")

@@ -19,15 +19,13 @@ Run on training-split shards the model never trained on (fresh seeds), never on 
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 from tqdm import tqdm
 
-from model_export.evaluation.probes import probe_parser, recall_table
+from model_export.evaluation.probes import appearance_groups, appearance_table, cached_outputs, probe_parser, recall_table
 from model_export.evaluation.refiners import OnnxGMFlow
 from model_export.evaluation.shards import load_benchmark
-from research.probes.contour_probe import appearance_groups, network_outputs
+from research.probes.contour_probe import network_outputs
 from service import metrics
 from service.score_features import EDGE_SHIFTS, PhotometricEvidence, SilhouetteEvidence
 
@@ -71,11 +69,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
 
     data = load_benchmark(args.data, args.limit)
-    if os.path.exists(args.cache):
-        cache = dict(np.load(args.cache))
-    else:
-        cache = network_outputs(args, data)
-        np.savez(args.cache, **cache)
+    cache = cached_outputs(args.cache, lambda: network_outputs(args, data))
     runner = OnnxGMFlow(args.model, 1, pose_readout="head")
     scales = np.exp(np.linspace(-args.range, args.range, args.scales))
     unit = int(np.argmin(np.abs(np.log(scales))))
@@ -107,12 +101,7 @@ def main(argv: list[str] | None = None) -> None:
     print("ADD(-S)-0.1d recall (%) by visible fraction")
     print("\n".join(recall_table(correct, data["visib_fract"], 22)))
     print("by appearance")
-    groups = appearance_groups(data)
-    print(f"{'':22s}" + "".join(f"{g:>14s}" for g in groups))
-    print(f"{'samples':22s}" + "".join(f"{int(m.sum()):14d}" for m in groups.values()))
-    for v in names:
-        print(f"{v:22s}" + "".join(f"{100 * correct[v][m].mean():14.1f}" if m.any() else f"{'-':>14s}"
-                                   for m in groups.values()))
+    print("\n".join(appearance_table(correct, appearance_groups(data), 22)))
     shipped = correct["aligned (shipped)"]
     for name, s in chosen.items():
         gained, lost = int((correct[name] & ~shipped).sum()), int((~correct[name] & shipped).sum())

@@ -24,14 +24,13 @@ seconds.  Settings are chosen on shards the model never trained on, then confirm
 
 from __future__ import annotations
 
-import os
 import time
 from dataclasses import replace
 
 import numpy as np
 from tqdm import tqdm
 
-from model_export.evaluation.probes import head_driven_steps, probe_parser, recall_table
+from model_export.evaluation.probes import cached_outputs, head_driven_steps, probe_parser, recall_table
 from model_export.evaluation.refiners import OnnxGMFlow
 from model_export.evaluation.shards import load_benchmark
 from service import metrics
@@ -105,11 +104,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
 
     data = load_benchmark(args.data, args.limit)
-    if os.path.exists(args.cache):
-        cache = dict(np.load(args.cache))
-    else:
-        cache = network_outputs(args, data)
-        np.savez(args.cache, **cache)
+    cache = cached_outputs(args.cache, lambda: network_outputs(args, data))
     runner = OnnxGMFlow(args.model, 1, pose_readout="head")
     config = replace(AlignmentConfig(), iterations=args.align_iterations, max_pixels=args.max_pixels)
     n = len(data["diameter"])
