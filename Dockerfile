@@ -41,8 +41,11 @@ RUN --mount=type=bind,from=builder,source=/wheels,target=/wheels \
 COPY models/gmflow-small /opt/gmflow/models/gmflow-small
 COPY objects/demo /opt/gmflow/objects/demo
 
+# The contour templates' cache (service/template_cache.py) is the one place the server writes:
+# a volume there (docker-compose.yml, deploy/k8s) keeps them across restarts and replicas.
 RUN useradd --system --uid 10001 --user-group --no-create-home --home-dir /nonexistent \
-      --shell /usr/sbin/nologin gmflow
+      --shell /usr/sbin/nologin gmflow \
+ && install -d -o 10001 -g 10001 /var/cache/gmflow/templates
 
 ENV PATH=/opt/venv/bin:$PATH \
     GMFLOW_HOME=/opt/gmflow \
@@ -51,6 +54,7 @@ ENV PATH=/opt/venv/bin:$PATH \
     GMFLOW_METRICS_PORT=9090 \
     GMFLOW_HEALTH_PORT=50052 \
     GMFLOW_LOG_JSON=true \
+    GMFLOW_TEMPLATE_CACHE=/var/cache/gmflow/templates \
     PYOPENGL_PLATFORM=osmesa \
     MESA_SHADER_CACHE_DISABLE=true \
     PYTHONDONTWRITEBYTECODE=1 \

@@ -25,12 +25,17 @@ services:
       GMFLOW_ORT_THREADS: "1"
       GMFLOW_GRACE_S: "10"
       GMFLOW_LOG_JSON: "true"
-      # More accurate poses for ~25 % more latency on the default model (README "Model"):
+      # The default model aligns each pose to the object's silhouette (README "Model"); ~15 %
+      # faster and less accurate without (the score is then uncalibrated):
       # GMFLOW_POSE_READOUT: flow_pnp_visible_aligned
-      # Your own objects / model: uncomment the volumes line below and these two.
+      # Your own objects / model: add the volumes below and these two.
       # GMFLOW_OBJECTS: /data/objects
       # GMFLOW_MODEL: /data/model
-    # volumes: ["./my-objects:/data/objects:ro", "./my-model:/data/model:ro"]
+    volumes:
+      # the objects' contour templates, built once per mesh and shared by the replicas
+      - template-cache:/var/cache/gmflow/templates
+      # - ./my-objects:/data/objects:ro
+      # - ./my-model:/data/model:ro
     # reached through Envoy (gRPC) and Prometheus (metrics) only; 50052: health, for the
     # probe below and Envoy's health checks
     expose: ["50051", "9090", "50052"]
@@ -95,4 +100,5 @@ services:
     restart: unless-stopped
 
 volumes:
+  template-cache:
   envoy-config:

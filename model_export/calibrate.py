@@ -26,7 +26,10 @@ than ``--max-recall-loss`` points); where none does, the one with the fewest wor
 no such recall loss.  The fit records the whole trade-off (``record.fitted_on.never_worse``).
 
 ``fit`` writes ``<model>/score_calibration.json``, adds it to the manifest (``score_calibration``
-and its sha256) and, with ``--check``, reports AUROC and ECE on a held-out table.
+and its sha256) and, with ``--check``, reports AUROC and ECE on a held-out table.  Tables of
+another readout than the manifest's (``features --pose-readout``) give
+``score_calibration-<readout>.json`` instead, listed in ``score_calibrations``: the server serves
+it when told ``--pose-readout`` that readout.
 """
 
 from __future__ import annotations
@@ -388,24 +391,36 @@ def write_check(out: Path, result: dict, calibration: ScoreCalibration, table: d
                      f"held-out training-split samples, {calibration.pose_readout}, N = {calibration.iterations}")
     np.savez_compressed(out / "features.npz", **table)
     first = load_benchmark(str(table["sources"][int(table["source"][0])]), samples)
-    keep = ("target", "source", "source_depth", "K_crop", "pose_init")
+    # the crops and renders, and where the readout aligns contours, what names the shapes' meshes
+    keep = ("target", "source", "source_depth", "K_crop", "pose_init") + tuple(k for k in ("shape_seed", "generator")
+                                                                            if k in first)
     symmetric = first["symmetric"] if "symmetric" in first else np.zeros(samples, bool)
     np.savez_compressed(out / "samples.npz", **{k: first[k] for k in keep}, symmetric=symmetric,
                         table_source=np.full(samples, int(table["source"][0])), table_index=np.arange(samples))
 
 
 def write(model_dir: Path, calibration: ScoreCalibration) -> Path:
-    """``<model>/score_calibration.json``, named in the manifest with its sha256."""
+    """The calibration into the model folder, named in the manifest with its sha256: as
+    ``score_calibration.json`` (``score_calibration``) where it is fitted for the manifest's
+    readout, else as ``score_calibration-<readout>.json`` among ``score_calibrations``, the
+    calibrations a server told ``--pose-readout`` that readout serves (replacing one fitted for
+    the same readout)."""
     import hashlib  # noqa: PLC0415
 
-    path = model_dir / CALIBRATION_FILE
-    path.write_text(json.dumps(calibration.to_dict(), indent=1) + "\n")
     manifest_path = model_dir / "manifest.json"
     manifest = json.loads(manifest_path.read_text())
-    manifest["score_calibration"] = {"file": CALIBRATION_FILE,
-                                     "score_kind": "p_add_0.1d", "pose_readout": calibration.pose_readout,
-                                     "iterations": calibration.iterations}
-    manifest["sha256"][CALIBRATION_FILE] = hashlib.sha256(path.read_bytes()).hexdigest()
+    readout = calibration.pose_readout
+    default = readout == manifest.get("pose_readout", "head")
+    name = CALIBRATION_FILE if default else f"{Path(CALIBRATION_FILE).stem}-{readout}.json"
+    path = model_dir / name
+    path.write_text(json.dumps(calibration.to_dict(), indent=1) + "\n")
+    entry = {"file": name, "score_kind": "p_add_0.1d", "pose_readout": readout, "iterations": calibration.iterations}
+    if default:
+        manifest["score_calibration"] = entry
+    else:
+        others = [e for e in manifest.get("score_calibrations", []) if e.get("pose_readout") != readout]
+        manifest["score_calibrations"] = others + [entry]
+    manifest["sha256"][name] = hashlib.sha256(path.read_bytes()).hexdigest()
     manifest_path.write_text(json.dumps(manifest, indent=1))
     return path
 

@@ -144,8 +144,9 @@ def regraph(model_dir: Path) -> dict:
         for name in GRAPHS:
             os.replace(Path(tmp) / name, model_dir / name)
     new["name"] = old["name"]
-    if "score_calibration" in old:
-        new["score_calibration"] = old["score_calibration"]
+    for key in ("score_calibration", "score_calibrations"):
+        if key in old:
+            new[key] = old[key]
     new["sha256"] = {**old["sha256"], **new["sha256"]}  # files other than the graphs keep theirs
     new["regraphed_from"] = {"git_revision": old.get("git_revision"), "exported_at": old.get("exported_at"),
                              "sha256": {name: old["sha256"][name] for name in GRAPHS}}

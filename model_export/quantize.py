@@ -35,15 +35,13 @@ from model_export.evaluation.shards import load_benchmark
 from service.model import OnnxRefinerModel
 from service.pipeline import RefinementLoop, RefineTarget, prepare_rendered
 
-COPIED = ("score_calibration.json",)  # the checkpoint stays in the source folder (its manifest entry names it there)
-
 
 class RecordingModel:
     """The float32 model, keeping a copy of every feed the loop gives its two graphs."""
 
     def __init__(self, model: OnnxRefinerModel) -> None:
         self.model, self.spec = model, model.spec
-        self.score_calibration = model.score_calibration
+        self.score_calibration, self.score_calibrations = model.score_calibration, model.score_calibrations
         self.encoder_feeds: list[dict[str, np.ndarray]] = []
         self.step_feeds: list[dict[str, np.ndarray]] = []
 
@@ -137,10 +135,11 @@ def quantize_folder(model_dir: Path, data_dirs: list[str], samples: int, out: Pa
     out.mkdir(parents=True, exist_ok=True)
     quantize_graph(model_dir / "encoder.onnx", out / "encoder.onnx", recorder.encoder_feeds)
     quantize_graph(model_dir / "step.onnx", out / "step.onnx", recorder.step_feeds)
-    for name in COPIED:
-        if (model_dir / name).exists():
-            shutil.copy2(model_dir / name, out / name)
     manifest = json.loads((model_dir / "manifest.json").read_text())
+    # the score calibrations come along (fitted on the float32 graphs: refit them on the int8 ones)
+    for entry in [manifest.get("score_calibration"), *manifest.get("score_calibrations", [])]:
+        if entry:
+            shutil.copy2(model_dir / entry["file"], out / entry["file"])
     manifest.pop("benchmark", None)  # the float32 graphs' times
     if "source_checkpoint" in manifest:  # the weights the graphs came from, in the float32 folder
         manifest["source_checkpoint"]["file"] = str(model_dir / manifest["source_checkpoint"]["file"])

@@ -264,27 +264,40 @@ class CalibratedScorer(Scorer):
                           features)
 
 
-def calibration_path(model_dir: Path, manifest: dict) -> Path | None:
-    """The model folder's calibration file as its manifest names it (``score_calibration.file``),
-    or None; a named file must be in the manifest's sha256 table (ModelError otherwise)."""
-    entry = manifest.get("score_calibration")
-    if entry is None:
-        return None
+def _calibration_file(model_dir: Path, manifest: dict, entry: object, where: str) -> Path:
     name = entry.get("file") if isinstance(entry, dict) else None
     if not isinstance(name, str) or not name or Path(name).name != name:
-        raise ModelError(f"{model_dir / 'manifest.json'}: score_calibration.file must name a file in the folder")
+        raise ModelError(f"{model_dir / 'manifest.json'}: {where}.file must name a file in the folder")
     if name not in (manifest.get("sha256") or {}):
         raise ModelError(f"{model_dir / 'manifest.json'}: {name} is not in its sha256 table")
     return model_dir / name
 
 
-def make_scorer(calibration: ScoreCalibration | None, pose_readout: str) -> Scorer:
-    """The calibrated scorer where the model folder has a calibration fitted for ``pose_readout``,
-    the former score otherwise (said in the log: ServerInfo.score_kind reports it too)."""
-    if calibration is None:
-        return ConsistencyScorer()
-    if calibration.pose_readout != pose_readout:
-        log.warning("score_calibration.json was fitted for the %s readout, not %s: serving the %s score",
-                    calibration.pose_readout, pose_readout, CONSISTENCY_KIND)
-        return ConsistencyScorer()
-    return CalibratedScorer(calibration)
+def calibration_path(model_dir: Path, manifest: dict) -> Path | None:
+    """The model folder's calibration file as its manifest names it (``score_calibration.file``),
+    or None; a named file must be in the manifest's sha256 table (ModelError otherwise)."""
+    entry = manifest.get("score_calibration")
+    return None if entry is None else _calibration_file(model_dir, manifest, entry, "score_calibration")
+
+
+def other_calibration_paths(model_dir: Path, manifest: dict) -> list[Path]:
+    """The calibrations fitted for readouts other than the manifest's (``score_calibrations``:
+    a list of entries like ``score_calibration``), so that a server told ``--pose-readout`` one
+    of them still serves a calibrated score; each file in the sha256 table."""
+    entries = manifest.get("score_calibrations", [])
+    if not isinstance(entries, list):
+        raise ModelError(f"{model_dir / 'manifest.json'}: score_calibrations must be a list")
+    return [_calibration_file(model_dir, manifest, e, f"score_calibrations[{i}]") for i, e in enumerate(entries)]
+
+
+def make_scorer(calibrations: dict[str, ScoreCalibration], pose_readout: str) -> Scorer:
+    """The calibrated scorer where the model folder has a calibration fitted for ``pose_readout``
+    (``calibrations``: by the readout each was fitted for), the former score otherwise (said in
+    the log: ServerInfo.score_kind reports it too)."""
+    if pose_readout in calibrations:
+        return CalibratedScorer(calibrations[pose_readout])
+    if calibrations:
+        log.warning("the model folder's score calibrations were fitted for the %s readout%s, not %s: serving the %s "
+                    "score", ", ".join(sorted(calibrations)), "s" if len(calibrations) > 1 else "", pose_readout,
+                    CONSISTENCY_KIND)
+    return ConsistencyScorer()

@@ -153,21 +153,23 @@ class ObjectCatalog:
 
     # -------------------------------------------------------------- meshes
 
-    def get(self, object_id: str) -> ObjectModel:
+    def get(self, object_id: str, counted: bool = True) -> ObjectModel:
+        """The object's loaded model; ``counted`` False leaves the hit and miss counters alone
+        (a lookup on behalf of :meth:`derived`, whose request already looked the mesh up)."""
         info = self.info(object_id)
         with self._lock:
             model = self._cache.get(object_id)
             if model is not None:
                 self._cache.move_to_end(object_id)
-                self.hits += 1
+                self.hits += counted
                 return model
         with self._load_locks[object_id]:  # one loader per object; others wait for it
             with self._lock:
                 model = self._cache.get(object_id)
                 if model is not None:
-                    self.hits += 1
+                    self.hits += counted
                     return model
-                self.misses += 1
+                self.misses += counted
             model = self._load(info)
             with self._lock:
                 self._cache[object_id] = model
@@ -179,7 +181,7 @@ class ObjectCatalog:
         """``build(model)`` for the object, computed once while its mesh stays cached (the contour
         templates of ``service.contour_templates``, say): its ``nbytes`` count against the cache
         bound, and it is dropped with the mesh.  Thread-safe; one builder per object."""
-        model = self.get(object_id)
+        model = self.get(object_id, counted=False)
         with self._lock:
             value = self._derived.get(object_id, {}).get(name)
         if value is not None:

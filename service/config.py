@@ -103,13 +103,16 @@ class ServerConfig:
     ort_providers: str = setting("CPUExecutionProvider", help="onnxruntime providers, comma-separated, in "
                                                               "priority order")
     mesh_cache_mb: int = setting(512, help="bytes of meshes (and their contour templates) kept loaded", minimum=1)
+    template_cache: str = setting("", help="folder keeping the objects' contour templates between starts (built "
+                                           "once per mesh, 1.5-3 s each); empty = built again after each start")
     grace_s: float = setting(10.0, help="SIGTERM: in-flight calls get this long to finish", minimum=0.0)
     log_level: str = setting("INFO", help="log level", choices=("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL"))
     log_json: bool = setting(False, help="log one JSON object per line")
     tls_cert: str = setting("", help="PEM certificate; with --tls-key, the server speaks TLS")
     tls_key: str = setting("", help="PEM private key of --tls-cert")
     tls_client_ca: str = setting("", help="PEM; when set, clients must present a certificate it signed (mTLS)")
-    warmup: bool = setting(True, help="run the model once and load the first 64 meshes before reporting SERVING")
+    warmup: bool = setting(True, help="run the model once and load the first 64 meshes (and their contour "
+                                      "templates, where the readout uses them) before reporting SERVING")
 
     @property
     def providers(self) -> list[str]:

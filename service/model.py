@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service.calibration import ScoreCalibration, calibration_path
+from service.calibration import ScoreCalibration, calibration_path, other_calibration_paths
 from service.errors import ModelError
 from service.readout import check_readout
 
@@ -78,6 +78,10 @@ class OnnxRefinerModel:
         # the score's fitted parameters (service.calibration), sha256-checked above like the graphs
         calibration = calibration_path(self.dir, self.manifest)
         self.score_calibration = ScoreCalibration.load(calibration) if calibration else None
+        # every calibration by the readout it was fitted for: the manifest's readout's and the others'
+        self.score_calibrations = {c.pose_readout: c for c in
+                                   [ScoreCalibration.load(p) for p in other_calibration_paths(self.dir, self.manifest)]
+                                   + ([self.score_calibration] if self.score_calibration else [])}
         available = ort.get_available_providers()
         wanted = providers or ["CPUExecutionProvider"]
         unknown = [p for p in wanted if p not in available]

@@ -26,7 +26,7 @@ import numpy as np
 from service import geometry as geo
 from service.batching import BatchingConfig, DynamicBatcher
 from service.calibration import Scorer, make_scorer
-from service.catalog import ObjectCatalog
+from service.catalog import ObjectCatalog, ObjectModel
 from service.classical import ClassicalConfig, ClassicalRefiner, RigidObject, polish_config
 from service.contour_templates import TEMPLATE_RENDER_PX, ContourTemplates, mesh_templates, renderer_depth
 from service.errors import InvalidArgument
@@ -34,6 +34,7 @@ from service.model import OnnxRefinerModel
 from service.readout import cells_to_fit, confirmed_cells, make_readout
 from service.rendering import FIXED_LIGHTING, RendererPool, SceneItem
 from service.score_features import ScoreInputs
+from service.template_cache import TemplateCache
 
 # Score = exp(-consistency / SCORE_SCALE_PX) x the share of rendered cells the image confirms:
 # consistency is the mean disagreement (crop pixels) between the network's last intermediate
@@ -139,7 +140,7 @@ class RefinementLoop:
         self.readout = make_readout(pose_readout or model.spec.pose_readout)
         self.size = model.spec.input_size
         # the score stage: the model folder's calibration where it was fitted for this readout
-        self.scorer = scorer or make_scorer(model.score_calibration, self.readout.name)
+        self.scorer = scorer or make_scorer(model.score_calibrations, self.readout.name)
 
     @property
     def pose_readout(self) -> str:
@@ -245,7 +246,8 @@ class RefinementPipeline:
     def __init__(self, model: OnnxRefinerModel, catalog: ObjectCatalog, renderers: RendererPool,
                  polish_renderers: RendererPool | None = None, polish: ClassicalConfig | None = None,
                  pose_readout: str | None = None, batching: BatchingConfig | None = None,
-                 observe_batch: Callable[[int, int], None] = lambda objects, calls: None) -> None:
+                 observe_batch: Callable[[int, int], None] = lambda objects, calls: None,
+                 template_cache: TemplateCache | None = None) -> None:
         self.model = model
         self.loop = RefinementLoop(model, pose_readout)
         # concurrent calls' loops merged into one batch (service.batching); None = each runs its own
@@ -261,6 +263,7 @@ class RefinementPipeline:
         self._polishers = threading.local()  # one ClassicalRefiner (renderer + DIS state) per thread
         # contour templates render 16 views at a time at their own size (contexts made on first use)
         self.template_renderers = RendererPool(TEMPLATE_RENDER_PX, TEMPLATE_RENDER_PX)
+        self.template_cache = template_cache  # templates on disk between starts; None = built each start
 
     @property
     def pose_readout(self) -> str:
@@ -290,18 +293,25 @@ class RefinementPipeline:
         with times.stage("render"):
             rendered = self.renderers.get().render([SceneItem(target.object_id, obj.mesh, pose0)], crop.K_crop,
                                                    self.size, self.size, lighting=FIXED_LIGHTING)
-        with times.stage("contour"):  # (built once per mesh, then cached with it)
-            templates = self.contour_templates(target.object_id) if self.loop.readout.needs_contour_templates else None
+        templates = None
+        if self.loop.readout.needs_contour_templates:  # (0 ms for the readouts without the contour stage)
+            with times.stage("contour"):  # (built once per mesh, then cached with it)
+                templates = self.contour_templates(target.object_id)
         with times.stage("project"):
             return prepare_rendered(target, crop.K_crop, target_crop, rendered.rgb, rendered.depth, field_prefix,
                                     self.model.spec.flow_stride, templates)
 
     def contour_templates(self, object_id: str) -> ContourTemplates:
         """The object's contour templates (service.contour_templates), built on first use with this
-        thread's template renderer and kept with its mesh in the catalog, whose bound counts their bytes."""
-        renderer = self.template_renderers.get()
-        return self.catalog.derived(object_id, "contour_templates",
-                                    lambda obj: mesh_templates(obj.mesh, renderer_depth(renderer, object_id, obj.mesh)))
+        thread's template renderer, or read from the template cache when it holds them, and kept
+        with its mesh in the catalog, whose bound counts their bytes."""
+
+        def build(obj: ObjectModel) -> ContourTemplates:
+            def render() -> ContourTemplates:  # (a GL context only where templates are rendered, not read)
+                return mesh_templates(obj.mesh, renderer_depth(self.template_renderers.get(), object_id, obj.mesh))
+            return render() if self.template_cache is None else self.template_cache.get(obj.mesh, render)
+
+        return self.catalog.derived(object_id, "contour_templates", build)
 
     def refine(
         self,

@@ -150,8 +150,14 @@ def _load(handle: ServerHandle) -> None:
         model, catalog, pipeline = stack.model, stack.catalog, stack.pipeline
         if cfg.warmup:
             model.warmup((1, 2))
+            templates = pipeline.loop.readout.needs_contour_templates
+            started = time.monotonic()
             for object_id in catalog.ids()[:64]:
                 catalog.get(object_id)  # fail fast on broken meshes, warm the cache
+                if templates:  # else each object's first request would wait 1.5-3 s for them
+                    pipeline.contour_templates(object_id)
+            log.info("warm-up: %d objects%s in %.1f s", min(64, len(catalog.ids())),
+                     " with contour templates" if templates else "", time.monotonic() - started)
         handle.servicer.attach(pipeline, catalog)
         handle.health.set("", health_pb2.HealthCheckResponse.SERVING)
         handle.health.set(SERVICE_NAME, health_pb2.HealthCheckResponse.SERVING)

@@ -16,6 +16,7 @@ from service.config import ServerConfig
 from service.model import OnnxRefinerModel
 from service.pipeline import RefinementPipeline
 from service.rendering import RendererPool
+from service.template_cache import TemplateCache
 
 
 @dataclass
@@ -36,7 +37,8 @@ class RefinementStack:
         pipeline = RefinementPipeline(model, catalog, RendererPool(size, size),
                                       pose_readout=cfg.pose_readout or None,
                                       batching=BatchingConfig(cfg.max_batch, cfg.max_batch_delay_ms / 1e3),
-                                      observe_batch=observe_batch)
+                                      observe_batch=observe_batch,
+                                      template_cache=TemplateCache(cfg.template_cache) if cfg.template_cache else None)
         return cls(model, catalog, pipeline)
 
     @property

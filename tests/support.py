@@ -27,6 +27,17 @@ DEMO_OBJECTS = REPO_ROOT / "objects" / "demo"
 SHIPPED_MODEL = REPO_ROOT / "models" / "gmflow-small"
 
 
+_SESSION_TEMPLATES: list[tempfile.TemporaryDirectory] = []
+
+
+def session_template_cache() -> Path:
+    """One contour-template folder for the test process's servers, made on first use: the first
+    server builds the demo objects' templates (1.5-3 s each), the others read them back."""
+    if not _SESSION_TEMPLATES:
+        _SESSION_TEMPLATES.append(tempfile.TemporaryDirectory(prefix="gmflow-test-templates-"))
+    return Path(_SESSION_TEMPLATES[0].name)
+
+
 def model_dir() -> Path:
     """The model the tests run: the shipped one, or ``GMFLOW_TEST_MODEL`` while developing."""
     path = Path(os.environ.get("GMFLOW_TEST_MODEL", SHIPPED_MODEL))
@@ -40,11 +51,13 @@ class ServerProcess:
 
     Use as a context manager; ``stop()`` sends SIGTERM and waits for the exit code.
     ``credentials`` are the channel credentials for a TLS server (health checks and
-    :meth:`channel` use them); plaintext otherwise."""
+    :meth:`channel` use them); plaintext otherwise.  ``template_cache`` is its
+    ``--template-cache`` (default: :func:`session_template_cache`)."""
 
     def __init__(self, *args: str, model: Path | None = None, objects: Path = DEMO_OBJECTS,
                  env: dict[str, str] | None = None, workers: int = 2, queue_size: int = 8,
-                 ort_threads: int = 1, credentials: grpc.ChannelCredentials | None = None) -> None:
+                 ort_threads: int = 1, credentials: grpc.ChannelCredentials | None = None,
+                 template_cache: Path | None = None) -> None:
         self._tmp = tempfile.TemporaryDirectory(prefix="gmflow-test-")
         self.port_file = Path(self._tmp.name) / "port"
         self.log_path = Path(self._tmp.name) / "server.log"
@@ -52,7 +65,8 @@ class ServerProcess:
                     "--metrics-port", "0", "--health-port", "0", "--port-file", str(self.port_file),
                     "--model", str(model or model_dir()), "--objects", str(objects),
                     "--workers", str(workers), "--queue-size", str(queue_size),
-                    "--ort-threads", str(ort_threads), *args]
+                    "--ort-threads", str(ort_threads),
+                    "--template-cache", str(template_cache or session_template_cache()), *args]
         self.env = {**os.environ, **(env or {})}
         self.credentials = credentials
         self.proc: subprocess.Popen | None = None

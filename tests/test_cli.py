@@ -165,7 +165,7 @@ def test_bench_service_measures_a_server_it_starts(tmp_path: Path) -> None:
     assert report["server_memory"]["hwm_mib"] > 0
 
 
-def test_bench_pipeline_reports_every_stage_for_both_runtimes(tmp_path: Path) -> None:
+def test_bench_pipeline_reports_every_stage_for_both_runtimes(tmp_path: Path, shipped_model_dir: Path) -> None:
     """``gmflow bench pipeline`` runs on the shipped model and writes every row it prints;
     a smoke run (2 repeats): what it measures is checked, not how fast."""
     out = tmp_path / "bench.json"
@@ -188,7 +188,7 @@ def test_bench_pipeline_reports_every_stage_for_both_runtimes(tmp_path: Path) ->
     assert report["matmul_peak_gflops"] > 0
     # the shipped checkpoint is the one the model was exported from; the only warning is that the
     # eager twin reports the head's pose while the service path reads out the manifest's
-    assert report["pose_readout"] == "flow_pnp_visible_aligned"
+    assert report["pose_readout"] == json.loads((shipped_model_dir / "manifest.json").read_text())["pose_readout"]
     assert len(report["warnings"]) == 1 and "eager twin" in report["warnings"][0], report["warnings"]
     assert "end-to-end N=2" in result.stdout and "decode JPEG" in result.stdout
     passes = stages["end_to_end_N1_passes2"]  # the service's two-pass mode: ORT only

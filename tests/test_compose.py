@@ -128,13 +128,24 @@ def test_refiner_health_check_is_the_images(refiner, image):
 
 def test_user_data_volumes_land_where_the_config_variables_point(refiner):
     text = COMPOSE_FILE.read_text()
-    commented = yaml.safe_load(text.split("# volumes: ", 1)[1].splitlines()[0])
+    # the user-data mounts, commented out under the refiner's volumes: "# - ./my-objects:/data/objects:ro"
+    commented = [line.strip()[len("# - "):] for line in text.splitlines() if line.strip().startswith("# - ./")]
+    assert len(commented) == 2
     targets = {mount.split(":")[1] for mount in commented}
     assert all(mount.endswith(":ro") for mount in commented), "user data is mounted read-only"
     env_lines = {line.strip().lstrip("# ").split(":")[0]: line.split(":", 1)[1].strip()
                  for line in text.splitlines() if line.strip().startswith(("# GMFLOW_OBJECTS:", "# GMFLOW_MODEL:"))}
     assert set(env_lines.values()) == targets
     assert config_from(environ=env_lines).objects == env_lines["GMFLOW_OBJECTS"]
+
+
+def test_the_template_cache_volume_is_where_the_image_keeps_templates(refiner, image):
+    """The one folder the server writes (GMFLOW_TEMPLATE_CACHE, set in the image) is a named
+    volume the replicas share, so a mesh's contour templates are built once."""
+    folder = image["env"]["GMFLOW_TEMPLATE_CACHE"]
+    assert config_from(environ={"GMFLOW_TEMPLATE_CACHE": folder}).template_cache == folder
+    mounts = [v for v in refiner["volumes"] if v.split(":")[1] == folder]
+    assert len(mounts) == 1 and not mounts[0].startswith("./") and not mounts[0].endswith(":ro")
 
 
 def test_named_volumes_are_declared_and_deploy_files_mounted_read_only(compose):

@@ -300,6 +300,20 @@ def test_compose_runs_replicas_behind_envoy(compose):
     assert f"{listen_port}:{listen_port}" in envoy["ports"]
 
 
+def test_the_template_cache_is_writable_where_the_root_filesystem_is_not(runtime, k8s):
+    """The image's GMFLOW_TEMPLATE_CACHE is made for its user, and the pod, whose root
+    filesystem is read-only, mounts a volume there: the one folder the server writes."""
+    folder = _env_of(runtime)["GMFLOW_TEMPLATE_CACHE"]
+    uid = [args for ins, args in runtime if ins == "USER"][-1].split(":")[0]
+    assert any(ins == "RUN" and f"install -d -o {uid} -g {uid} {folder}" in args for ins, args in runtime)
+    pod = k8s["Deployment"]["spec"]["template"]["spec"]
+    (container,) = pod["containers"]
+    assert container["securityContext"]["readOnlyRootFilesystem"] is True
+    (mount,) = [m for m in container["volumeMounts"] if m["mountPath"] == folder]
+    assert not mount.get("readOnly", False)
+    assert mount["name"] in {v["name"] for v in pod["volumes"]}
+
+
 def test_compose_mounts_exist_and_user_data_is_documented(compose):
     for name, service in compose["services"].items():
         for volume in service.get("volumes", []):
@@ -307,7 +321,8 @@ def test_compose_mounts_exist_and_user_data_is_documented(compose):
             if source.startswith("./"):
                 assert (REPO_ROOT / source).exists(), f"{name} mounts missing {source}"
     text = (REPO_ROOT / "docker-compose.yml").read_text()
-    assert re.search(r"^\s*# volumes: .*/data/objects.*/data/model", text, re.M)
+    assert re.search(r"^\s*# - \./[\w-]+:/data/objects:ro$", text, re.M)
+    assert re.search(r"^\s*# - \./[\w-]+:/data/model:ro$", text, re.M)
     assert "# GMFLOW_OBJECTS: /data/objects" in text and "# GMFLOW_MODEL: /data/model" in text
 
 

@@ -63,7 +63,7 @@ class RecordingModel:
     def __init__(self, model: OnnxRefinerModel) -> None:
         self._model = model
         self.spec = model.spec
-        self.score_calibration = model.score_calibration  # the pipeline's score stage reads it
+        self.score_calibrations = model.score_calibrations  # the pipeline's score stage reads it
         self.encoder_inputs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self.steps: list[tuple[np.ndarray, dict[str, np.ndarray]]] = []  # (query flow, outputs) per step
 

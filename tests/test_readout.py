@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from model_export.evaluation.config import EvalConfig
+from model_export.evaluation.objects import ProceduralObjects
 from model_export.evaluation.refiners import OnnxGMFlow, make_refiner
 from model_export.evaluation.shards import load_benchmark
 from model_export.synth import synth_v1_config, write_shard
@@ -183,10 +184,13 @@ def test_a_manifest_naming_an_unknown_readout_is_refused(tmp_path):
 
 
 def test_the_shipped_model_names_its_readout():
-    """The aligned fit where it was measured better: 63.7 against the head's 50.7 % on synth-v1
-    at N = 4 (docs/results/gmflow-small-v1/paired-head-vs-aligned.md), for 17 % more end-to-end latency
-    (docs/results/bench/bench_readouts_128.txt)."""
-    assert OnnxRefinerModel(REPO_ROOT / "models" / "gmflow-small").spec.pose_readout == "flow_pnp_visible_aligned"
+    """The aligned fit followed by the contour alignment, where it was measured better: synth-v2
+    28.4 -> 32.1 %, synth-v1 60.8 -> 63.7 % against the aligned fit alone at N = 4, paired
+    (docs/results/contour/paired-2026-12-24.md); its score calibration is fitted for it."""
+    spec = OnnxRefinerModel(REPO_ROOT / "models" / "gmflow-small").spec
+    assert spec.pose_readout == "flow_pnp_visible_aligned_contour"
+    manifest = json.loads((REPO_ROOT / "models" / "gmflow-small" / "manifest.json").read_text())
+    assert manifest["score_calibration"]["pose_readout"] == spec.pose_readout
 
 
 def test_evaluate_refuses_a_readout_where_there_is_no_loop():
@@ -226,7 +230,7 @@ def test_the_score_drops_where_the_image_does_not_show_the_object(tmp_path):
     size = json.loads((model_dir() / "manifest.json").read_text())["input_size"]
     write_shard((replace(synth_v1_config(), num_shapes=2, crop_size=size), 98, 0, 4, str(tmp_path), False))
     batch = {k: v for k, v in load_benchmark(tmp_path).items() if k != "_shards"}
-    refiner = OnnxGMFlow(str(model_dir()), threads=1)
+    refiner = OnnxGMFlow(str(model_dir()), threads=1, objects=ProceduralObjects())  # (the contour readout's meshes)
     seen, _, _ = refiner.pipeline.iterate(refiner.prepared(batch), 4)
     noise = np.random.default_rng(0).integers(0, 256, size=batch["target"].shape, dtype=np.uint8)
     unseen, _, _ = refiner.pipeline.iterate(refiner.prepared(batch | {"target": noise}), 4)

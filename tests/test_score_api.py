@@ -39,6 +39,21 @@ def test_server_info_says_what_the_score_means(stub):
     assert info.track_lost_score == pytest.approx(ServerConfig().track_lost_score)
 
 
+def test_the_readout_without_the_contour_stage_serves_its_own_calibrated_score(shipped_model_dir, stub, scenes):
+    """``--pose-readout flow_pnp_visible_aligned`` (faster, no contour stage) on the default
+    model: the folder's calibration for that readout, so the score is still a probability, and
+    a different one from the default readout's for the same request."""
+    with ServerProcess("--pose-readout", "flow_pnp_visible_aligned", model=shipped_model_dir, workers=1) as proc, \
+            proc.channel() as channel:
+        aligned = pb_grpc.PoseRefinerStub(channel)
+        info = aligned.GetServerInfo(pb.GetServerInfoRequest(), timeout=TIMEOUT_S)
+        assert (info.pose_readout, info.score_kind) == ("flow_pnp_visible_aligned", CALIBRATED_KIND)
+        fast = aligned.RefinePose(refine_request(scenes[0]), timeout=TIMEOUT_S)
+    default = stub.RefinePose(refine_request(scenes[0]), timeout=TIMEOUT_S)
+    assert fast.timings.contour_ms == 0 and default.timings.contour_ms > 0
+    assert 0.0 <= fast.score <= 1.0 and fast.score != default.score
+
+
 def test_a_missing_object_scores_near_zero(stub, scenes):
     """The image holds only background where the initial pose puts the object."""
     for seed, scene in enumerate(scenes[:3]):
@@ -74,6 +89,8 @@ def _guard_always(source: Path, target: Path) -> Path:
     for path in source.iterdir():
         if path.suffix == ".onnx":
             os.symlink(path, target / path.name)
+        elif path.name.startswith("score_calibration-"):  # the other readouts' calibrations, as they are
+            (target / path.name).write_bytes(path.read_bytes())
     calibration = json.loads((source / CALIBRATION_FILE).read_text())
     worse = calibration["heads"]["worse"]
     worse["iso_y"] = [1.0] * len(worse["iso_y"])

@@ -6,14 +6,17 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from model_export.calibrate import Labels, RecordingScorer, load_table
+from model_export.calibrate import Labels, RecordingScorer, load_table, write
 from model_export.evaluation.calibration import expected_calibration_error, reliability_table
+from model_export.evaluation.objects import GeneratedObjects, ProceduralObjects
 from model_export.evaluation.report import auroc
+from model_export.evaluation.templates import BenchmarkTemplates
 from service import geometry as geo
 from service.calibration import (CALIBRATED_KIND, CALIBRATION_FILE, CONSISTENCY_KIND, CalibratedScorer,
                                  ScoreCalibration, make_scorer)
@@ -62,11 +65,18 @@ def test_the_held_out_table_is_what_the_score_stage_computes(model, held_out, sh
     with np.load(shipped_model_dir / CHECK_DIR / "samples.npz") as z:
         samples = {k: z[k] for k in z.files}
     recorder = RecordingScorer()
-    loop = RefinementLoop(model, scorer=recorder)
+    loop = RefinementLoop(model, str(held_out["pose_readout"]), scorer=recorder)
+    templates = None
+    if loop.readout.needs_contour_templates:  # the shapes' meshes, from the generator that made them
+        templates = BenchmarkTemplates(GeneratedObjects() if "generator" in samples else ProceduralObjects())
     prepared = [prepare_rendered(RefineTarget("0", samples["pose_init"][i].astype(np.float64),
                                               symmetric=bool(samples["symmetric"][i])),
                                  samples["K_crop"][i].astype(np.float64), samples["target"][i], samples["source"][i],
-                                 samples["source_depth"][i]) for i in range(len(samples["pose_init"]))]
+                                 samples["source_depth"][i],
+                                 contour_templates=templates.get(int(samples["shape_seed"][i])) if templates else None)
+                for i in range(len(samples["pose_init"]))]
+    if templates is not None:
+        templates.close()
     loop.iterate(prepared, int(held_out["iterations"]))
     rows = [int(np.flatnonzero((held_out["source"] == s) & (held_out["index"] == i))[0])
             for s, i in zip(samples["table_source"], samples["table_index"])]
@@ -145,9 +155,10 @@ def test_malformed_calibrations_are_refused_with_the_field(calibration):
 
 
 def test_a_calibration_for_another_readout_serves_the_former_score(calibration):
-    assert make_scorer(calibration, calibration.pose_readout).kind == CALIBRATED_KIND
-    assert make_scorer(calibration, "head").kind == CONSISTENCY_KIND
-    assert make_scorer(None, calibration.pose_readout).kind == CONSISTENCY_KIND
+    by_readout = {calibration.pose_readout: calibration}
+    assert make_scorer(by_readout, calibration.pose_readout).kind == CALIBRATED_KIND
+    assert make_scorer(by_readout, "head").kind == CONSISTENCY_KIND
+    assert make_scorer({}, calibration.pose_readout).kind == CONSISTENCY_KIND
     # the score of a returned pose does not look at where the refinement started
     assert set(calibration.heads["correct"].features) <= set(POSE_FEATURES)
     assert set(calibration.heads["worse"].features) <= set(FEATURE_NAMES)
@@ -217,3 +228,38 @@ def test_feature_tables_for_the_contour_readout_build_and_keep_its_templates(shi
                      pose_readout=readout, templates_dir=str(templates))
     assert decoys["decoy"].all() and len(decoys["decoy"]) == 2
     assert {p: p.stat().st_mtime_ns for p in sorted(templates.iterdir())} == stamps  # read back, not rebuilt
+
+
+ALIGNED = "flow_pnp_visible_aligned"  # the readout without the contour stage, which the shipped folder also calibrates
+
+
+def test_each_readout_with_a_calibration_gets_its_own(model):
+    """The shipped folder holds a calibration for its readout and one for the aligned readout
+    (``score_calibrations``): a loop reading out either serves a calibrated score, fitted for it."""
+    assert set(model.score_calibrations) == {model.spec.pose_readout, ALIGNED}
+    for readout in (model.spec.pose_readout, ALIGNED):
+        loop = RefinementLoop(model, readout)
+        assert loop.score_kind == CALIBRATED_KIND and loop.scorer.calibration.pose_readout == readout
+    assert RefinementLoop(model, "head").score_kind == CONSISTENCY_KIND
+
+
+def test_calibrate_writes_another_readouts_calibration_beside_the_manifests(shipped_model_dir, tmp_path):
+    model_dir = _model_copy(shipped_model_dir, tmp_path / "model")
+    aligned = ScoreCalibration.load(model_dir / f"score_calibration-{ALIGNED}.json")
+    write(model_dir, aligned)  # again for the same readout: its entry is replaced, not repeated
+    write(model_dir, replace(aligned, pose_readout="flow_pnp_visible"))  # a third readout: added
+    manifest = json.loads((model_dir / "manifest.json").read_text())
+    assert manifest["score_calibration"]["pose_readout"] == manifest["pose_readout"]  # the manifest's own: untouched
+    assert [e["pose_readout"] for e in manifest["score_calibrations"]] == [ALIGNED, "flow_pnp_visible"]
+    assert manifest["score_calibrations"][1]["file"] == "score_calibration-flow_pnp_visible.json"
+    loaded = OnnxRefinerModel(model_dir, intra_op_threads=1)
+    assert set(loaded.score_calibrations) == {manifest["pose_readout"], ALIGNED, "flow_pnp_visible"}
+
+
+def test_a_listed_calibration_outside_the_sha256_table_is_refused(shipped_model_dir, tmp_path):
+    model_dir = _model_copy(shipped_model_dir, tmp_path / "model")
+    manifest = json.loads((model_dir / "manifest.json").read_text())
+    del manifest["sha256"][f"score_calibration-{ALIGNED}.json"]
+    (model_dir / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ModelError, match=f"score_calibration-{ALIGNED}.json is not in its sha256 table"):
+        OnnxRefinerModel(model_dir, intra_op_threads=1)

@@ -138,18 +138,19 @@ def test_timings_score_and_request_id_are_filled(stub, scenes, manifest):
 
 
 def test_pose_readout_flag_serves_the_head_readout(shipped_model_dir, scenes, demo_catalog, stub):
-    """The default model reads out ``flow_pnp_visible_aligned`` (its manifest); ``--pose-readout
-    head`` serves the pose head's pose instead: no alignment runs (its stage time is 0, the
-    default server's is not), the poses differ, and they still refine most scenes."""
+    """The default model reads out ``flow_pnp_visible_aligned_contour`` (its manifest);
+    ``--pose-readout head`` serves the pose head's pose instead: no alignment runs (its stage
+    time is 0, the default server's is not), the poses differ, and they still refine most scenes."""
     with ServerProcess("--pose-readout", "head", model=shipped_model_dir) as proc, proc.channel() as channel:
         head_stub = pb_grpc.PoseRefinerStub(channel)
         head = head_stub.RefinePose(refine_request(scenes[1]), timeout=TIMEOUT_S)
         aligned = stub.RefinePose(refine_request(scenes[1]), timeout=TIMEOUT_S)
         assert aligned.timings.align_ms > 0 and head.timings.align_ms == 0
+        assert aligned.timings.contour_ms > 0 and head.timings.contour_ms == 0
         assert not np.array_equal(pose_array(aligned.pose), pose_array(head.pose))
         info = head_stub.GetServerInfo(pb.GetServerInfoRequest(), timeout=TIMEOUT_S)
         assert info.pose_readout == "head" and info.model == aligned.model
-        # the calibration was fitted for the aligned readout: the head readout serves the former score
+        # the calibration was fitted for the contour readout: the head readout serves the former score
         assert info.score_kind == "confirmed_consistency"
         before, after = refine_errors(head_stub, demo_catalog, scenes[:10], TIMEOUT_S)
     improved = int(np.sum(after < before - MIN_GAIN_M))

@@ -14,7 +14,9 @@ import numpy as np
 import pytest
 
 from model_export import figures, sweeps
+from model_export.evaluation.objects import ProceduralObjects
 from model_export.evaluation.shards import load_benchmark
+from model_export.evaluation.templates import BenchmarkTemplates
 from model_export.shapes import make_shape
 from model_export.synth import write_shard
 from service import geometry as geo
@@ -231,9 +233,15 @@ def test_iteration_sweep_follows_the_pipelines_trace(swept, tiny_set) -> None:
     opts, specs, results = swept
     data = load(tiny_set)
     pipeline = RefinementPipeline(OnnxRefinerModel(model_dir(), intra_op_threads=1), None, None)
+    # the readouts that align contours need the shapes' templates, as the evaluation builds them
+    templates = BenchmarkTemplates(ProceduralObjects()) if pipeline.loop.readout.needs_contour_templates else None
     prepared = [prepare_rendered(RefineTarget("", data["pose_init"][i].astype(np.float64)),
                                  data["K_crop"][i].astype(np.float64), data["target"][i], data["source"][i],
-                                 data["source_depth"][i]) for i in range(len(data["diameter"]))]
+                                 data["source_depth"][i],
+                                 contour_templates=templates.get(int(data["shape_seed"][i])) if templates else None)
+                for i in range(len(data["diameter"]))]
+    if templates is not None:
+        templates.close()
     out = []  # in the evaluation's batches, so that onnxruntime sees the same batch shapes
     for start in range(0, len(prepared), opts.batch_size):
         out += pipeline.iterate(prepared[start:start + opts.batch_size], 8, return_trace=True)[0]

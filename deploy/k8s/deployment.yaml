@@ -80,9 +80,13 @@ spec:
             capabilities: { drop: [ALL] }
           volumeMounts:
             - { name: tmp, mountPath: /tmp }
+            # GMFLOW_TEMPLATE_CACHE (the image's default): ~1.5 MiB of contour templates per object
+            - { name: template-cache, mountPath: /var/cache/gmflow/templates }
             # - { name: user-data, mountPath: /data, readOnly: true }
       volumes:
         - name: tmp
           emptyDir: { sizeLimit: 64Mi }
+        - name: template-cache  # per pod; a shared volume (ReadWriteMany) saves each new pod the builds
+          emptyDir: { sizeLimit: 512Mi }
         # - name: user-data
         #   persistentVolumeClaim: { claimName: gmflow-data }

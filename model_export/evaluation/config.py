@@ -34,6 +34,8 @@ class EvalConfig:
                                 choices=("",) + READOUTS)
     never_worse: bool = setting(False, help="the service's never-worse guard on the default N's pose (gmflow/onnx): "
                                             "the initial pose where it is judged better; the report adds the share kept")
+    templates: str = setting("", help="folder that keeps the objects' contour templates between runs (one per "
+                                      "benchmark), for the readouts that align to the silhouette (empty = not kept)")
 
     @property
     def full_image_passes(self) -> bool:

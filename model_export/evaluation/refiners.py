@@ -32,7 +32,8 @@ class OnnxGMFlow:
 
     def __init__(self, model_dir: str, threads: int, pose_readout: str = "", score_iterations: int = 4,
                  never_worse: bool = False,
-                 objects: "ProceduralObjects | GeneratedObjects | CatalogObjects | None" = None) -> None:
+                 objects: "ProceduralObjects | GeneratedObjects | CatalogObjects | None" = None,
+                 templates_folder: str = "") -> None:
         self.model = OnnxRefinerModel(model_dir, intra_op_threads=threads)
         # Crops and renders come with the benchmark: the network's loop is all that runs on them.
         self.pipeline: RefinementLoop | RefinementPipeline = RefinementLoop(self.model, pose_readout or None)
@@ -41,7 +42,7 @@ class OnnxGMFlow:
         if needs and objects is None:
             raise ValueError(f"the {self.pipeline.readout.name} readout needs the objects' meshes: "
                              "a BOP set needs --meshes (its models folder)")
-        self.templates = BenchmarkTemplates(objects) if needs else None
+        self.templates = BenchmarkTemplates(objects, templates_folder) if needs else None
         self.score_iterations = score_iterations
         self.never_worse = never_worse
 
@@ -89,8 +90,8 @@ class OnnxGMFlowPasses(OnnxGMFlow):
 
     def __init__(self, model_dir: str, threads: int, steps: int,
                  objects: "ProceduralObjects | GeneratedObjects | CatalogObjects", polish: int = 0,
-                 pose_readout: str = "", never_worse: bool = False) -> None:
-        super().__init__(model_dir, threads, pose_readout, steps, never_worse, objects)
+                 pose_readout: str = "", never_worse: bool = False, templates_folder: str = "") -> None:
+        super().__init__(model_dir, threads, pose_readout, steps, never_worse, objects, templates_folder)
         self.steps = steps
         self.polish_iterations = polish
         # passes after the first crop and render from the full image, as the service does
@@ -188,9 +189,10 @@ def make_refiner(cfg: EvalConfig,
             raise ValueError("--passes and --polish render the objects again: a BOP set needs --meshes "
                              "(its models folder)")
         return OnnxGMFlowPasses(cfg.model, cfg.threads, cfg.default_iterations, objects, cfg.polish, cfg.pose_readout,
-                                cfg.never_worse)
+                                cfg.never_worse, cfg.templates)
     if cfg.backend == "onnx":
-        return OnnxGMFlow(cfg.model, cfg.threads, cfg.pose_readout, cfg.default_iterations, cfg.never_worse, objects)
+        return OnnxGMFlow(cfg.model, cfg.threads, cfg.pose_readout, cfg.default_iterations, cfg.never_worse, objects,
+                          cfg.templates)
     if cfg.backend == "torch":
         return TorchGMFlow(cfg.checkpoint or str(Path(cfg.model) / "checkpoint.pt"), cfg.threads)
     raise ValueError(f"unknown backend {cfg.backend!r}")

@@ -8,11 +8,10 @@ import time
 from collections import OrderedDict
 from pathlib import Path
 
-import numpy as np
-
 from service.contour_templates import (TEMPLATE_IMAGE_PX, TEMPLATE_RENDER_PX, VIEW_SUBDIVISIONS, ContourTemplates,
                                        mesh_templates, renderer_depth)
 from service.rendering import Renderer
+from service.template_cache import read_templates, write_templates
 
 
 class BenchmarkTemplates:
@@ -37,9 +36,7 @@ class BenchmarkTemplates:
             return self._cache[object_id]
         path = self.folder / f"{object_id}-s{self.subdivisions}-{TEMPLATE_IMAGE_PX}px-tiled.npz" if self.folder else None
         if path is not None and path.exists():
-            with np.load(path) as z:
-                templates = ContourTemplates(z["directions"], z["points"], z["normals"], z["centre"],
-                                             float(z["diameter"]))
+            templates = read_templates(path)
         else:
             if self._renderer is None:
                 self._renderer = Renderer(TEMPLATE_RENDER_PX, TEMPLATE_RENDER_PX)
@@ -49,8 +46,7 @@ class BenchmarkTemplates:
                                        self.subdivisions)
             self.build_seconds.append(time.perf_counter() - started)
             if path is not None:
-                np.savez(path, directions=templates.directions, points=templates.points, normals=templates.normals,
-                         centre=templates.centre, diameter=templates.diameter)
+                write_templates(path, templates)
         self._cache[object_id] = templates
         while len(self._cache) > self.max_objects:
             self._cache.popitem(last=False)
