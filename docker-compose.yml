@@ -43,6 +43,8 @@ services:
       test: ["CMD", "python", "-m", "service.healthprobe", "--service", "gmflow.v1.PoseRefiner", "--quiet"]
       interval: 10s
       timeout: 5s
+      # the image's; a catalog of your own builds its contour templates at the first start
+      # (1.5-3 s per object, into the template-cache volume): raise it for more than ~20
       start_period: 60s
       retries: 3
     stop_grace_period: 15s  # > GMFLOW_GRACE_S: in-flight calls finish on `docker compose down`

@@ -272,6 +272,11 @@ check_contents() {
   fact torch_files "${torch//$mnt/}"
   fact torch_importable "$(capture None "${BUILDAH[@]}" run --isolation chroot "$CTR" -- python -c \
     'import importlib.util; print(importlib.util.find_spec("torch"))')"
+  # warm-up wrote one contour-template file per demo object into the image's template cache
+  fact template_files "$(capture 0 "${BUILDAH[@]}" run --isolation chroot "$CTR" -- python -c \
+    'import glob, os; print(len(glob.glob(os.environ["GMFLOW_TEMPLATE_CACHE"] + "/*.npz")))')"
+  fact demo_objects "$(capture 0 "${BUILDAH[@]}" run --isolation chroot "$CTR" -- python -c \
+    'import glob, os; print(len(glob.glob(os.environ["GMFLOW_HOME"] + "/objects/demo/*.ply")))')"
 }
 
 check_from_host() {

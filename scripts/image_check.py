@@ -202,6 +202,9 @@ def contents_checks(facts: dict[str, str], config: dict, grace_s: float) -> dict
         "sigterm_drains": check(facts.get("sigterm_exit_code") == "0" and exit_after < grace_s + GRACE_SLACK_S,
                                 exit_code=facts.get("sigterm_exit_code", ""), exit_after_s=exit_after,
                                 grace_s=grace_s),
+        # the one folder the server writes, as the image's user: a template file per demo object
+        "template_cache": check(facts.get("template_files", "0") == facts.get("demo_objects", "") != "0",
+                                files=facts.get("template_files", ""), demo_objects=facts.get("demo_objects", "")),
     }
 
 

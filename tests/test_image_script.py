@@ -119,7 +119,7 @@ def test_container_test_runs_the_image_as_written_then_stops_it_with_sigterm(cac
     lines = commands("test", GMFLOW_IMAGE_CACHE=cache, REPORT=str(report))
     steps = ["from --pull=never", "run --isolation chroot gmflow-image-test -- <Entrypoint> <Cmd>",
              "-- <Healthcheck.Test>", "scripts.image_check probe", "vfs mount gmflow-image-test",
-             "find_spec(\"torch\")", "kill -TERM", "push", "scripts.image_check report"]
+             "find_spec(\"torch\")", "GMFLOW_TEMPLATE_CACHE", "kill -TERM", "push", "scripts.image_check report"]
     positions = [lines.index(only(lines, step)) for step in steps]
     assert positions == sorted(positions), lines
     assert f"--output {report}" in only(lines, "scripts.image_check report")
@@ -146,16 +146,18 @@ def test_lifecycle_log_reads_json_and_plain_lines():
 
 GOOD_FACTS = {"healthcheck_command": "python -m service.healthprobe", "healthcheck_passed_after_s": "4",
               "serve_uid": "10001", "compilers": "", "torch_files": "", "torch_importable": "None",
-              "sigterm_exit_code": "0", "sigterm_exit_after_s": "1.5"}
+              "sigterm_exit_code": "0", "sigterm_exit_after_s": "1.5", "template_files": "6", "demo_objects": "6"}
 
 
 def test_contents_checks_pass_and_fail_on_what_they_should():
     config = {"User": "10001:10001"}
     assert all(c["passed"] for c in image_check.contents_checks(GOOD_FACTS, config, 10.0).values())
     bad = {**GOOD_FACTS, "serve_uid": "0", "compilers": "/usr/bin/gcc", "torch_importable": "ModuleSpec(torch)",
-           "sigterm_exit_code": "1"}
+           "sigterm_exit_code": "1", "template_files": "0"}
     failed = {name for name, c in image_check.contents_checks(bad, config, 10.0).items() if not c["passed"]}
-    assert failed == {"non_root", "no_compiler", "no_torch", "sigterm_drains"}
+    assert failed == {"non_root", "no_compiler", "no_torch", "sigterm_drains", "template_cache"}
+    no_objects = {**GOOD_FACTS, "template_files": "0", "demo_objects": "0"}  # nothing to build: nothing shown
+    assert not image_check.contents_checks(no_objects, config, 10.0)["template_cache"]["passed"]
     slow = {**GOOD_FACTS, "sigterm_exit_after_s": "30"}
     assert not image_check.contents_checks(slow, config, 10.0)["sigterm_drains"]["passed"]
     unhealthy = {k: v for k, v in GOOD_FACTS.items() if k != "healthcheck_passed_after_s"}

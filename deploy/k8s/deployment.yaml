@@ -63,7 +63,9 @@ spec:
           startupProbe:
             grpc: { port: 50052, service: gmflow.v1.PoseRefiner }
             periodSeconds: 2
-            failureThreshold: 60  # model load + warm-up: up to 2 minutes
+            # model load + warm-up, which builds the contour templates of up to 64 objects when the
+            # pod's template cache is empty (1.5-3 s each on two cores): up to 5 minutes
+            failureThreshold: 150
           readinessProbe:
             grpc: { port: 50052, service: gmflow.v1.PoseRefiner }
             periodSeconds: 5
