@@ -155,7 +155,11 @@ def _load(handle: ServerHandle) -> None:
             for object_id in catalog.ids()[:64]:
                 catalog.get(object_id)  # fail fast on broken meshes, warm the cache
                 if templates:  # else each object's first request would wait 1.5-3 s for them
-                    pipeline.contour_templates(object_id)
+                    try:
+                        pipeline.contour_templates(object_id)
+                    except Exception:  # noqa: BLE001 - one odd mesh must not keep the others from serving
+                        log.warning("contour templates of object %s could not be built at warm-up; its requests "
+                                    "will try again", object_id, exc_info=True)
             log.info("warm-up: %d objects%s in %.1f s", min(64, len(catalog.ids())),
                      " with contour templates" if templates else "", time.monotonic() - started)
         handle.servicer.attach(pipeline, catalog)
