@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import time
 from dataclasses import replace
 
 import cv2
@@ -11,6 +12,7 @@ import numpy as np
 import pytest
 
 from model_export.evaluation.config import EvalConfig
+from model_export.evaluation.loop import run as run_evaluation
 from model_export.evaluation.objects import ProceduralObjects
 from model_export.evaluation.refiners import OnnxGMFlow, make_refiner
 from model_export.evaluation.shards import load_benchmark
@@ -265,3 +267,26 @@ def test_a_new_readout_is_one_registered_class(tmp_path, monkeypatch):
         assert len(r.trace) == 2 and all(np.array_equal(t, pose0) for t in r.trace)
     with pytest.raises(ValueError, match="initial_pose"):  # the registry is the test's own
         readouts.check_readout("no_such_readout")
+
+
+def test_the_evaluation_time_leaves_out_the_contour_templates_builds(tmp_path, monkeypatch):
+    """Templates are built once per shape (the service at warm-up), so the report's time per
+    refinement must not carry them: each build made 3 s slower here would add 1.5 s to each of
+    the 4 samples' time if it were counted."""
+    import model_export.evaluation.templates as benchmark_templates  # noqa: PLC0415
+
+    size = json.loads((model_dir() / "manifest.json").read_text())["input_size"]
+    (tmp_path / "set").mkdir()
+    write_shard((replace(synth_v1_config(), num_shapes=2, crop_size=size), 96, 0, 4, str(tmp_path / "set"), False))
+    real = benchmark_templates.mesh_templates
+
+    def slow(*args, **kwargs):
+        time.sleep(3.0)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(benchmark_templates, "mesh_templates", slow)
+    cfg = EvalConfig(data=str(tmp_path / "set"), model=str(model_dir()), iterations=(4,), threads=1, batch_size=4,
+                     pose_readout="flow_pnp_visible_aligned_contour")
+    err = run_evaluation(cfg, progress=False)
+    assert len(set(load_benchmark(tmp_path / "set")["shape_seed"].tolist())) == 2  # two builds: 6 s of sleep
+    assert err.seconds < 0.75, err.seconds

@@ -50,6 +50,12 @@ class OnnxGMFlow:
     def score_kind(self) -> str:
         return self.pipeline.score_kind
 
+    @property
+    def template_seconds(self) -> float:
+        """Seconds spent building the objects' contour templates so far: once per shape, and no
+        part of a refinement's time (the service builds them at warm-up)."""
+        return float(sum(self.templates.build_seconds)) if self.templates is not None else 0.0
+
     def object_id(self, batch: dict[str, np.ndarray], i: int) -> str:
         return str(int(batch["shape_seed"][i]))
 

@@ -120,7 +120,8 @@ def summarize(err: SampleErrors, cfg: EvalConfig) -> dict:
                            + (f" and {cfg.polish} polish iterations" if cfg.polish else "")
                            + " (the first pass's crop and render excluded, the others' included)"
                            if cfg.full_image_passes else
-                           f"N={max(cfg.iterations)} (crop and render excluded: see gmflow bench)"),
+                           f"N={max(cfg.iterations)} (crop, render and the contour templates' builds excluded: see gmflow "
+                           "bench)"),
     }
 
 
