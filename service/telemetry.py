@@ -35,6 +35,11 @@ class _LiveGauges:
         yield CounterMetricFamily("gmflow_mesh_cache_hits", "Object mesh cache hits", value=values.get("cache_hits", 0))
         yield CounterMetricFamily("gmflow_mesh_cache_misses", "Object mesh cache misses (mesh loads)",
                                   value=values.get("cache_misses", 0))
+        yield CounterMetricFamily("gmflow_contour_templates_built", "Objects whose contour templates were rendered",
+                                  value=values.get("templates_built", 0))
+        yield CounterMetricFamily("gmflow_contour_templates_read",
+                                  "Objects whose contour templates were read from --template-cache",
+                                  value=values.get("templates_read", 0))
 
 
 class Telemetry:

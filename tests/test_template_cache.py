@@ -13,7 +13,7 @@ from gmflow.v1 import refiner_pb2_grpc as pb_grpc
 from service.client import pose_array
 from service.contour_templates import ContourTemplates
 from service.template_cache import TemplateCache, geometry_key, read_templates, write_templates
-from tests.support import DEMO_OBJECTS, ServerProcess, make_scenes, refine_request
+from tests.support import DEMO_OBJECTS, ServerProcess, make_scenes, refine_request, scrape_metrics
 
 
 def some_templates(seed: int = 0) -> ContourTemplates:
@@ -86,11 +86,17 @@ def test_the_server_builds_templates_at_warm_up_and_reads_them_after_a_restart(t
         built = sorted(folder.glob("*.npz"))
         assert len(built) == len(objects)  # one per demo mesh, written before SERVING
         assert "with contour templates" in proc.log()
+        metrics = scrape_metrics(proc.metrics_url)
+        assert (metrics.value("gmflow_contour_templates_built_total"),
+                metrics.value("gmflow_contour_templates_read_total")) == (len(objects), 0)
         with proc.channel() as channel:
             first = pb_grpc.PoseRefinerStub(channel).RefinePose(refine_request(demo_scene), timeout=60)
     stamps = {p: p.stat().st_mtime_ns for p in built}
     with ServerProcess(model=shipped_model_dir, workers=1, template_cache=folder) as proc:
         with proc.channel() as channel:
             again = pb_grpc.PoseRefinerStub(channel).RefinePose(refine_request(demo_scene), timeout=60)
+        metrics = scrape_metrics(proc.metrics_url)
+        assert (metrics.value("gmflow_contour_templates_built_total"),
+                metrics.value("gmflow_contour_templates_read_total")) == (0, len(objects))
     assert {p: p.stat().st_mtime_ns for p in sorted(folder.glob("*.npz"))} == stamps  # read, not rewritten
     np.testing.assert_array_equal(pose_array(again.pose), pose_array(first.pose))
