@@ -263,10 +263,8 @@ class RefinementPipeline:
         self._polishers = threading.local()  # one ClassicalRefiner (renderer + DIS state) per thread
         # contour templates render 16 views at a time at their own size (contexts made on first use)
         self.template_renderers = RendererPool(TEMPLATE_RENDER_PX, TEMPLATE_RENDER_PX)
-        self.template_cache = template_cache  # templates on disk between starts; None = built each start
-        # objects whose templates were rendered / read from the template cache (metrics)
-        self.template_counts = {"built": 0, "read": 0}
-        self._template_counts_lock = threading.Lock()
+        # templates on disk between starts (with a folder), and the counts of those built and read
+        self.template_cache = template_cache or TemplateCache(None)
 
     @property
     def pose_readout(self) -> str:
@@ -310,16 +308,9 @@ class RefinementPipeline:
         with its mesh in the catalog, whose bound counts their bytes."""
 
         def build(obj: ObjectModel) -> ContourTemplates:
-            rendered = []
-
-            def render() -> ContourTemplates:  # (a GL context only where templates are rendered, not read)
-                rendered.append(True)
-                return mesh_templates(obj.mesh, renderer_depth(self.template_renderers.get(), object_id, obj.mesh))
-
-            templates = render() if self.template_cache is None else self.template_cache.get(obj.mesh, render)
-            with self._template_counts_lock:
-                self.template_counts["built" if rendered else "read"] += 1
-            return templates
+            # (a GL context only where templates are rendered, not read)
+            return self.template_cache.get(obj.mesh, lambda: mesh_templates(
+                obj.mesh, renderer_depth(self.template_renderers.get(), object_id, obj.mesh)))
 
         return self.catalog.derived(object_id, "contour_templates", build)
 

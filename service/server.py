@@ -224,8 +224,8 @@ def create_server(cfg: ServerConfig, load_in_background: bool = True) -> ServerH
         "cache_hits": servicer.catalog.hits if servicer.catalog else 0,
         "cache_misses": servicer.catalog.misses if servicer.catalog else 0,
         "renderers": handle.stack.renderer_count if handle.stack is not None else 0,
-        "templates_built": handle.stack.pipeline.template_counts["built"] if handle.stack is not None else 0,
-        "templates_read": handle.stack.pipeline.template_counts["read"] if handle.stack is not None else 0,
+        "templates_built": handle.stack.pipeline.template_cache.builds if handle.stack is not None else 0,
+        "templates_read": handle.stack.pipeline.template_cache.hits if handle.stack is not None else 0,
     })
     if cfg.metrics_port >= 0:
         from prometheus_client import start_http_server  # noqa: PLC0415

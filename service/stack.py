@@ -38,7 +38,7 @@ class RefinementStack:
                                       pose_readout=cfg.pose_readout or None,
                                       batching=BatchingConfig(cfg.max_batch, cfg.max_batch_delay_ms / 1e3),
                                       observe_batch=observe_batch,
-                                      template_cache=TemplateCache(cfg.template_cache) if cfg.template_cache else None)
+                                      template_cache=TemplateCache(cfg.template_cache or None))
         return cls(model, catalog, pipeline)
 
     @property

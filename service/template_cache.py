@@ -18,6 +18,7 @@ import hashlib
 import logging
 import os
 import tempfile
+import threading
 import zipfile
 from pathlib import Path
 from typing import Callable
@@ -75,34 +76,47 @@ def geometry_key(vertices: np.ndarray, faces: np.ndarray, subdivisions: int = VI
 
 
 class TemplateCache:
-    """A folder of templates, one file per mesh geometry (see the module's docstring)."""
+    """A folder of templates, one file per mesh geometry (see the module's docstring); without a
+    folder, it only builds.  ``hits`` and ``builds`` count the objects whose templates were read
+    and rendered (the server's metrics)."""
 
-    def __init__(self, folder: str | Path) -> None:
-        self.folder = Path(folder)
-        self.folder.mkdir(parents=True, exist_ok=True)
-        if not os.access(self.folder, os.W_OK):
-            raise ValueError(f"--template-cache {self.folder} is not writable")
+    def __init__(self, folder: str | Path | None) -> None:
+        self.folder = Path(folder) if folder else None
+        if self.folder is not None:
+            self.folder.mkdir(parents=True, exist_ok=True)
+            if not os.access(self.folder, os.W_OK):
+                raise ValueError(f"--template-cache {self.folder} is not writable")
         self.hits = 0
         self.builds = 0
+        self._count_lock = threading.Lock()  # warm-up builds on several threads
 
     def path(self, mesh: object) -> Path:
-        """The file of a ``trimesh.Trimesh``'s (metres) templates."""
+        """The file of a ``trimesh.Trimesh``'s (metres) templates (a cache with a folder)."""
+        assert self.folder is not None
         return self.folder / f"{geometry_key(np.asarray(mesh.vertices), np.asarray(mesh.faces))}.npz"
 
     def get(self, mesh: object, build: Callable[[], ContourTemplates]) -> ContourTemplates:
-        """The mesh's templates from the folder, else ``build()`` written there."""
-        path = self.path(mesh)
-        if path.exists():
+        """The mesh's templates from the folder, else ``build()`` (written there, with a folder)."""
+        path = self.path(mesh) if self.folder is not None else None
+        if path is not None and path.exists():
             try:
                 templates = read_templates(path)
-                self.hits += 1
+                self._count(hit=True)
                 return templates
             except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:  # a truncated or foreign file: build it again
                 log.warning("contour templates %s unreadable (%s); building them again", path.name, exc)
         templates = build()
-        self.builds += 1
-        try:
-            write_templates(path, templates)
-        except OSError as exc:  # a full or read-only disk costs the next start a build, not this request
-            log.warning("contour templates %s not written: %s", path.name, exc)
+        self._count(hit=False)
+        if path is not None:
+            try:
+                write_templates(path, templates)
+            except OSError as exc:  # a full or read-only disk costs the next start a build, not this request
+                log.warning("contour templates %s not written: %s", path.name, exc)
         return templates
+
+    def _count(self, hit: bool) -> None:
+        with self._count_lock:
+            if hit:
+                self.hits += 1
+            else:
+                self.builds += 1
