@@ -48,7 +48,7 @@ from tqdm import tqdm
 from model_export.evaluation.calibration import (calibration_markdown, calibration_summary,
                                                  expected_calibration_error, plot_reliability)
 from model_export.evaluation.report import VISIBILITY_BINS, WORSE_MARGIN_D, auroc, visibility_masks
-from model_export.evaluation.objects import GeneratedObjects, ProceduralObjects
+from model_export.evaluation.objects import synthetic_objects
 from model_export.textures import APPEARANCE_CLASSES
 from model_export.evaluation.shards import load_benchmark
 from model_export.evaluation.templates import BenchmarkTemplates
@@ -116,8 +116,7 @@ def extract(model_dir: str, data_dirs: list[str], iterations: int = 0, threads: 
         if loop.readout.needs_contour_templates:
             if templates is not None:
                 templates.close()
-            templates = BenchmarkTemplates(GeneratedObjects() if "generator" in data else ProceduralObjects(),
-                                           templates_dir)
+            templates = BenchmarkTemplates(synthetic_objects(data), templates_dir)
         contour = (lambda i: templates.get(int(data["shape_seed"][i]))) if templates is not None else (lambda i: None)
         for start in tqdm(range(0, len(pairs), batch_size), desc=f"features {Path(folder).name}", disable=not progress):
             batch = pairs[start:start + batch_size]

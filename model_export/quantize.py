@@ -41,7 +41,7 @@ class RecordingModel:
 
     def __init__(self, model: OnnxRefinerModel) -> None:
         self.model, self.spec = model, model.spec
-        self.score_calibration, self.score_calibrations = model.score_calibration, model.score_calibrations
+        self.score_calibrations = model.score_calibrations
         self.encoder_feeds: list[dict[str, np.ndarray]] = []
         self.step_feeds: list[dict[str, np.ndarray]] = []
 

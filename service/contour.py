@@ -123,6 +123,8 @@ class Outline:
         n2 = (normal_cam[:, :2] - normal_cam[:, 2:3] * cam[:, :2] / z) * np.array([K[0, 0], K[1, 1]])
         n2 /= np.linalg.norm(n2, axis=1, keepdims=True) + 1e-12
         keep = (z[:, 0] > 1e-3) & np.isfinite(uv).all(axis=1)
+        if keep.all():  # (nearly always: the points are in front of the camera) no copies
+            return Outline(points, uv, n2, view, keep)
         return Outline(points[keep], uv[keep], n2[keep], view, keep)
 
 
@@ -233,8 +235,8 @@ class CorrespondenceLines:
         variance = np.maximum(weights @ candidates ** 2 - mean ** 2, 0.0) + cfg.min_std_px ** 2 + scale ** 2 / 12.0
         evidence = best - no_contour
         at_centre = log_like[:, half] - no_contour
-        inner = segments < -scale
-        inside_object = p_object[:, inner].mean(axis=1)
+        inner = int(np.count_nonzero(segments < -scale))  # the first segments: the line's inner half
+        inside_object = p_object[:, :inner].mean(axis=1)
         valid = in_crop  # the line's centre in the crop (samples beyond it count as neither)
         return LineDistributions(mean, variance, evidence, at_centre, inside_object, valid)
 
@@ -287,9 +289,10 @@ class LineEnergy:
         r = self.offsets(pose) - self.mean
         return 0.5 * float(np.sum(self.information * r * r))
 
-    def derivatives(self, pose: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-        """(E, dE/dx (6,), Gauss-Newton Hessian (6, 6)) at ``pose`` (x = 0 there)."""
-        r = self.offsets(pose) - self.mean
+    def derivatives(self, pose: np.ndarray, offsets: np.ndarray | None = None) -> tuple[float, np.ndarray, np.ndarray]:
+        """(E, dE/dx (6,), Gauss-Newton Hessian (6, 6)) at ``pose`` (x = 0 there); ``offsets``:
+        :meth:`offsets` at ``pose``, where the caller has them."""
+        r = (self.offsets(pose) if offsets is None else offsets) - self.mean
         du, dv = projection_derivatives(self.points, pose, self.K)
         J = du * self.normals[:, :1] + dv * self.normals[:, 1:]  # (L, 6) d offset / d x
         weighted = J * self.information[:, None]
@@ -378,19 +381,21 @@ class ContourAlignment:
         return self._shown[outline.view][outline.keep]
 
     def solve(self, pose: np.ndarray, visibility: VisibilityEvidence | None = None,
-              prior: ContourPrior | None = None) -> ContourResult:
-        """Levenberg-Marquardt-like: per scale, the colour models from around the current outline,
-        then rounds of one regularised Newton step on the lines' Gaussian energy, accepted only
-        where the outline it gives explains the lines better (:meth:`fit`); else the
-        regularisation grows and the step shrinks."""
+              prior: ContourPrior | None = None, scales: tuple[int, ...] | None = None,
+              start: np.ndarray | None = None) -> ContourResult:
+        """Levenberg-Marquardt-like: per scale (``scales``, default the config's), the colour
+        models from around the current outline, then rounds of one regularised Newton step on the
+        lines' Gaussian energy, accepted only where the outline it gives explains the lines better
+        (:meth:`fit`); else the regularisation grows and the step shrinks.  ``start`` (default
+        ``pose``) is the pose the result is judged plausible against and kept where it is not."""
         cfg = self.config
-        start = pose
+        start = pose if start is None else start
         moved_by = np.zeros(6)  # the update so far (sum of steps: the prior's argument)
         state = None
-        for scale in cfg.scales:
+        for scale in cfg.scales if scales is None else scales:
             outline = self.outline(pose)
             posterior = self.colours.fit(outline, self.shown(outline))
-            state = self._state(pose, posterior, scale, visibility)
+            state = self._state(pose, posterior, scale, visibility, outline)
             if state is None:
                 return ContourResult(start, 0, 0.0, False)
             damping = 1.0
@@ -417,10 +422,11 @@ class ContourAlignment:
         return ContourResult(pose, state.used, state.evidence, True, state.fit)
 
     def _state(self, pose: np.ndarray, posterior: ColourPosterior, scale: int,
-               visibility: VisibilityEvidence | None) -> _RoundState | None:
-        """The outline, its lines and their weights at ``pose`` (None with too few usable lines)."""
+               visibility: VisibilityEvidence | None, outline: Outline | None = None) -> _RoundState | None:
+        """The outline (``outline``, where the caller has it at ``pose``), its lines and their
+        weights at ``pose`` (None with too few usable lines)."""
         cfg = self.config
-        outline = self.outline(pose)
+        outline = self.outline(pose) if outline is None else outline
         if len(outline.uv) < cfg.min_lines:
             return None
         lines = self.lines.distributions(posterior, outline, scale)
@@ -441,10 +447,11 @@ class ContourAlignment:
         ``damping`` times the Tikhonov term (and the prior's model, if any)."""
         cfg = self.config
         energy = LineEnergy(state.outline, state.lines, state.weights, self.K)
-        r = (energy.offsets(pose) - state.lines.mean) / np.sqrt(state.lines.variance)
+        offsets = energy.offsets(pose)
+        r = (offsets - state.lines.mean) / np.sqrt(state.lines.variance)
         robust = np.minimum(1.0, cfg.huber_sigma / np.maximum(np.abs(r), 1e-12))
         energy.information = state.weights * robust / state.lines.variance
-        _, g, H = energy.derivatives(pose)
+        _, g, H = energy.derivatives(pose, offsets)
         H = H + damping * self.regulariser(pose)
         if prior is not None:
             H = H + prior.H
@@ -480,7 +487,7 @@ class ObjectColours:
         hist = np.zeros((bins, bins), np.float32)
         if bright.any():
             r, g = self._chroma(rendered[bright], bins)
-            np.add.at(hist, (r, g), 1.0)
+            hist = np.bincount(r * bins + g, minlength=bins * bins).astype(np.float32).reshape(bins, bins)
             # tolerance for the scene's light colour: a bin's neighbours count as its colour
             hist = cv2.GaussianBlur(hist, (0, 0), 1.0)
             hist /= hist.max()

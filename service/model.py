@@ -76,12 +76,11 @@ class OnnxRefinerModel:
                 raise ModelError(f"model file {path.name} fails its sha256 check "
                                  f"(manifest {expected[:12]}…, file {actual[:12]}…)")
         # the score's fitted parameters (service.calibration), sha256-checked above like the graphs
-        calibration = calibration_path(self.dir, self.manifest)
-        self.score_calibration = ScoreCalibration.load(calibration) if calibration else None
-        # every calibration by the readout it was fitted for: the manifest's readout's and the others'
-        self.score_calibrations = {c.pose_readout: c for c in
-                                   [ScoreCalibration.load(p) for p in other_calibration_paths(self.dir, self.manifest)]
-                                   + ([self.score_calibration] if self.score_calibration else [])}
+        # every calibration by the readout it was fitted for: the others', then the manifest's
+        # readout's (last, so that it is the one kept for its readout)
+        own = calibration_path(self.dir, self.manifest)
+        paths = [*other_calibration_paths(self.dir, self.manifest), *([own] if own else [])]
+        self.score_calibrations = {c.pose_readout: c for c in map(ScoreCalibration.load, paths)}
         available = ort.get_available_providers()
         wanted = providers or ["CPUExecutionProvider"]
         unknown = [p for p in wanted if p not in available]

@@ -119,6 +119,20 @@ def test_a_perturbed_pose_of_a_flat_object_converges_to_the_silhouette(demo_cata
         assert scene.error_d(result.pose) <= 0.05, (seed, scene.error_d(start), scene.error_d(result.pose))
 
 
+def test_a_solve_over_some_scales_keeps_the_start_it_is_given(demo_catalog, renderer, templates):
+    """``solve(scales=..., start=...)``, the coarse-then-fine split the probes use: the coarse
+    scales move the pose, and a fine solve whose result is refused returns the ``start`` it was
+    given, not the pose it began from."""
+    scene = FlatScene(demo_catalog, renderer, OBJECTS[0], 50)
+    start = scene.start()
+    coarse = ContourAlignment(templates(scene), scene.target, scene.K).solve(start, scales=(4, 2))
+    assert coarse.moved and not np.array_equal(coarse.pose, start)
+    no_turning = replace(ContourConfig(), max_rotation_deg=0.0)  # any result turned from the start is refused
+    refused = ContourAlignment(templates(scene), scene.target, scene.K, no_turning).solve(coarse.pose, scales=(1,),
+                                                                                          start=start)
+    assert not refused.moved and np.array_equal(refused.pose, start)
+
+
 def test_the_gradient_is_the_energy_s(demo_catalog, renderer, templates):
     """LineEnergy's analytic gradient against central differences in ``perturbed``'s parameters."""
     scene = FlatScene(demo_catalog, renderer, OBJECTS[0], 5)

@@ -86,7 +86,7 @@ def test_the_shipped_int8_folder_serves_with_its_own_score_calibration():
     float32 folder's copy."""
     folder = model_dir().parent / "gmflow-small-int8"
     model = OnnxRefinerModel(folder, intra_op_threads=1)
-    assert model.score_calibration is not None
+    assert model.spec.pose_readout in model.score_calibrations
     own = json.loads((folder / "manifest.json").read_text())["sha256"]["score_calibration.json"]
     float32 = json.loads((model_dir() / "manifest.json").read_text())["sha256"]["score_calibration.json"]
     assert own != float32

@@ -14,7 +14,7 @@ import pytest
 
 from model_export.calibrate import Labels, RecordingScorer, load_table, write
 from model_export.evaluation.calibration import expected_calibration_error, reliability_table
-from model_export.evaluation.objects import GeneratedObjects, ProceduralObjects
+from model_export.evaluation.objects import synthetic_objects
 from model_export.evaluation.report import auroc
 from model_export.evaluation.templates import BenchmarkTemplates
 from service import geometry as geo
@@ -68,7 +68,7 @@ def test_the_held_out_table_is_what_the_score_stage_computes(model, held_out, sh
     loop = RefinementLoop(model, str(held_out["pose_readout"]), scorer=recorder)
     templates = None
     if loop.readout.needs_contour_templates:  # the shapes' meshes, from the generator that made them
-        templates = BenchmarkTemplates(GeneratedObjects() if "generator" in samples else ProceduralObjects())
+        templates = BenchmarkTemplates(synthetic_objects(samples))
     prepared = [prepare_rendered(RefineTarget("0", samples["pose_init"][i].astype(np.float64),
                                               symmetric=bool(samples["symmetric"][i])),
                                  samples["K_crop"][i].astype(np.float64), samples["target"][i], samples["source"][i],

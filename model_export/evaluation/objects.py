@@ -122,4 +122,11 @@ def object_source(cfg: EvalConfig,
         return CatalogObjects(cfg.meshes)
     if "bop_obj_id" in data:
         return None
+    return synthetic_objects(data)
+
+
+def synthetic_objects(data: dict[str, np.ndarray]) -> ProceduralObjects | GeneratedObjects:
+    """The meshes of a synthetic set's shapes, rebuilt from the seeds its shards store: generator
+    v2's objects where the shards say they are its (a ``generator`` field), v1's procedural shapes
+    otherwise."""
     return GeneratedObjects() if "generator" in data else ProceduralObjects()

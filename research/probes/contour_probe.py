@@ -24,7 +24,7 @@ from dataclasses import fields, replace
 import numpy as np
 from tqdm import tqdm
 
-from model_export.evaluation.objects import GeneratedObjects, ProceduralObjects
+from model_export.evaluation.objects import synthetic_objects
 from model_export.evaluation.probes import (appearance_groups, appearance_table, cached_outputs, head_driven_steps,
                                             probe_parser, recall_table)
 from model_export.evaluation.refiners import OnnxGMFlow
@@ -91,8 +91,7 @@ def main(argv: list[str] | None = None) -> None:
 
     data = load_benchmark(args.data, args.limit)
     cache = cached_outputs(args.cache, lambda: network_outputs(args, data))
-    objects = GeneratedObjects() if "generator" in data else ProceduralObjects()
-    store = BenchmarkTemplates(objects, args.templates, max_objects=8, subdivisions=args.subdivisions)
+    store = BenchmarkTemplates(synthetic_objects(data), args.templates, max_objects=8, subdivisions=args.subdivisions)
     runner = OnnxGMFlow(args.model, 1, pose_readout="head")
     variants = parse_variants(args.variant or ["contour:"])
     n = len(data["diameter"])
