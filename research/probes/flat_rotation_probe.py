@@ -2,7 +2,8 @@
 and do several starts fix the rotation?
 
 Two parts, on held-out training-split samples (the contour probe's shards, network cache and
-templates; flat = the v1 sets' chromaticity spread, ``appearance_groups``):
+templates; flat = the v1 sets' chromaticity spread or the v2 sets' class, ``appearance_groups``; ``--appearance``
+probes another group):
 
 1. *Capture range from known starts* (objects >= 0.7 visible): the contour alignment alone
    (``service.contour``, the stage's settings) from the true pose, from it with the depth
@@ -58,11 +59,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--templates", required=True, help="folder of per-shape template files")
     parser.add_argument("--subdivisions", type=int, default=3)
     parser.add_argument("--turn-deg", type=float, default=18.0)
+    parser.add_argument("--appearance", default="flat",
+                        help="which appearance group to probe (flat; textured; v2 sets: weak too)")
     args = parser.parse_args(argv)
 
     data = load_benchmark(args.data, args.limit)
     cache = np.load(args.cache)
-    flat = appearance_groups(data)["flat"]
+    probed = appearance_groups(data)[args.appearance]  # (flat ones, by default)
     store = BenchmarkTemplates(synthetic_objects(data), args.templates, max_objects=8, subdivisions=args.subdivisions)
     runner = OnnxGMFlow(args.model, 1, pose_readout="head")
     cfg = ContourConfig()
@@ -76,18 +79,19 @@ def main(argv: list[str] | None = None) -> None:
     starts = {"start alone": [], "best fit of 7": [], "oracle of 7": []}
     rotation = {"start": [], "nearest of 7": []}
     seconds = {"start alone": [], "best fit of 7": []}
-    n = len(flat)
+    n = len(probed)
     for first in range(0, n, 8):
         idx = np.arange(first, min(first + 8, n))
-        if not flat[idx].any():
+        if not probed[idx].any():
             continue
         batch = {k: v[idx] for k, v in data.items() if k != "_shards"}
         for j, (i, p) in enumerate(zip(idx, runner.prepared(batch))):
-            if not flat[i]:
+            if not probed[i]:
                 continue
             gt, d = batch["pose_gt"][j].astype(np.float64), float(batch["diameter"][j])
             points = batch["points"][j].astype(np.float64)
-            error = lambda pose: metrics.add_or_adds(pose, gt, points, False) / d
+            symmetric = bool(batch["symmetric"][j]) if "symmetric" in batch else False  # (v2 sets: ADD-S)
+            error = lambda pose: metrics.add_or_adds(pose, gt, points, symmetric) / d
             templates = store.get(int(batch["shape_seed"][j]))
             alignment = ContourAlignment(templates, p.target_crop, p.K_crop, cfg, ObjectColours(p.render_rgb, p.mask, cfg))
             if batch["visib_fract"][j] >= 0.7:
@@ -114,15 +118,15 @@ def main(argv: list[str] | None = None) -> None:
             rotation["start"].append(geo.rotation_angle_deg(start[:3, :3], gt[:3, :3]))
             rotation["nearest of 7"].append(min(geo.rotation_angle_deg(h[:3, :3], gt[:3, :3]) for h in hypotheses))
 
-    print(f"{args.data}: {int(flat.sum())} flat-coloured samples of {n}, templates: icosphere subdivisions "
+    print(f"{args.data}: {int(probed.sum())} {args.appearance} samples of {n}, templates: icosphere subdivisions "
           f"{args.subdivisions}")
-    print(f"1. the contour alignment from known starts ({len(capture['true pose'])} flat samples >= 0.7 visible)")
+    print(f"1. the contour alignment alone from known starts ({len(capture['true pose'])} samples >= 0.7 visible)")
     for name, rows in capture.items():
         r = np.array(rows)
         print(f"  {name:14s} ADD-0.1d {100 * np.mean(r[:, 0] < 0.1):5.1f} %   median ADD {np.median(r[:, 0]):.3f} d   "
               f"depth error median {np.median(r[:, 1]):+.3f} d, |.| {np.median(np.abs(r[:, 1])):.3f} d")
     print(f"2. from the shipped readout's pose, +- {args.turn_deg:g} deg about the camera axes (all "
-          f"{len(starts['start alone'])} flat samples)")
+          f"{len(starts['start alone'])} samples)")
     alone, best = np.array(starts["start alone"]), np.array(starts["best fit of 7"])
     for name, hits in starts.items():
         print(f"  {name:14s} ADD-0.1d {100 * np.mean(hits):5.1f} %")
