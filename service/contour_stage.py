@@ -19,11 +19,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
-import cv2
 import numpy as np
 
 from service.alignment import AlignmentConfig, PhotometricAlignment, usable_pixels
-from service.contour import ContourAlignment, ContourConfig, ContourPrior, ObjectColours, VisibilityEvidence
+from service.contour import ContourConfig, ContourPrior, ObjectColours, VisibilityEvidence, align_contour
 from service.contour_templates import ContourTemplates
 
 if TYPE_CHECKING:
@@ -37,14 +36,6 @@ class StageConfig:
     # its shading gives the photometric cost a confident but uninformative minimum)
     photometric_weight: float = 1.0
     photometric_weight_unconfirmed: float = 0.0
-    # several starts for a flat-coloured object (its render's chromaticity varies by less than
-    # flat_chroma_std, and fewer than flat_textured_share of its cells show grey-level texture): the
-    # network leaves its rotation ~20 degrees off, so the start and the start turned by
-    # +- start_turn_deg about each camera axis are aligned over the coarse scales, and the one whose
-    # outline explains its lines best goes on to the finest (0: the start alone)
-    start_turn_deg: float = 18.0
-    flat_chroma_std: float = 0.01
-    flat_textured_share: float = 0.5
     contour: ContourConfig = field(default_factory=ContourConfig)
 
 
@@ -67,27 +58,7 @@ class ContourStage:
             visibility = VisibilityEvidence(p.projector.coarse_mask, confirmed, p.target.initial_pose, p.K_crop,
                                             p.projector.stride, cfg.contour)
         colours = ObjectColours(p.render_rgb, p.mask, cfg.contour)
-        alignment = ContourAlignment(templates, p.target_crop, p.K_crop, cfg.contour, colours)
-        if (prior is None and cfg.start_turn_deg > 0 and len(cfg.contour.scales) > 1
-                and looks_one_colour(p.render_rgb, p.mask, cfg.flat_chroma_std, cfg.flat_textured_share)):
-            return self.best_of_starts(alignment, templates, start, visibility)
-        return alignment.solve(start, visibility, prior).pose
-
-    def best_of_starts(self, alignment: ContourAlignment, templates: ContourTemplates, start: np.ndarray,
-                       visibility: VisibilityEvidence | None) -> np.ndarray:
-        """:attr:`StageConfig.start_turn_deg`'s starts over the coarse scales, the best-fitting one
-        (:attr:`ContourResult.fit`, the mean contour log-likelihood at its outline) on to the
-        finest; ``start`` where none moved."""
-        coarse, finest = self.config.contour.scales[:-1], self.config.contour.scales[-1:]
-        best, best_fit = None, -np.inf
-        for turned in turned_starts(start, templates.centre.astype(np.float64), self.config.start_turn_deg):
-            result = alignment.solve(turned, visibility, scales=coarse)
-            if result.moved and result.fit > best_fit:
-                best, best_fit = (result.pose, turned), result.fit
-        if best is None:
-            return start
-        pose, turned = best
-        return alignment.solve(pose, visibility, scales=finest, start=turned).pose
+        return align_contour(templates, p.target_crop, p.K_crop, start, visibility, prior, cfg.contour, colours).pose
 
     def photometric_prior(self, p: PreparedObject, pose: np.ndarray, cells: np.ndarray | None,
                           weight: float) -> ContourPrior | None:
@@ -100,44 +71,3 @@ class ContourStage:
         residual, _, cache = problem.evaluate(pose)
         H, g = problem.normal_equations(pose, cache, residual)
         return ContourPrior(2.0 * weight * H, 2.0 * weight * g)
-
-
-_TEXTURE_CELL_PX = 8  # looks_one_colour's cells
-_TEXTURE_CELL_STD = 4.0  # grey levels (0-255): a cell varying less is flat (shading varies less over 8 px)
-
-
-def looks_one_colour(render_rgb: np.ndarray, mask: np.ndarray, max_chroma_std: float, max_textured_share: float) -> bool:
-    """Whether the rendered object (``render_rgb`` (S, S, 3) uint8 where ``mask`` (S, S)) is one
-    colour: its chromaticity (r, g, b over their sum) varies by less than ``max_chroma_std`` per
-    channel, and fewer than ``max_textured_share`` of its whole 8 x 8 px cells vary in grey level
-    (a grey print on a white box has one chromaticity, and its cells vary)."""
-    colours = render_rgb[mask].astype(np.float64) + 1.0
-    if len(colours) == 0:
-        return False
-    chroma = colours / colours.sum(axis=1, keepdims=True)
-    if chroma.std(axis=0).max() >= max_chroma_std:
-        return False
-    c = _TEXTURE_CELL_PX
-    side = mask.shape[0] // c
-    cells = lambda image: image[:side * c, :side * c].reshape(side, c, side, c).swapaxes(1, 2).reshape(side, side, -1)
-    whole = cells(mask).all(axis=2)  # (side, side) cells inside the object
-    if not whole.any():
-        return True
-    grey = cells(render_rgb.astype(np.float64).mean(axis=2))[whole]  # (cells, c * c)
-    return float((grey.std(axis=1) > _TEXTURE_CELL_STD).mean()) < max_textured_share
-
-
-def turned_starts(pose: np.ndarray, centre: np.ndarray, degrees: float) -> list[np.ndarray]:
-    """``pose`` (4x4 T_co) and the six poses turned from it by +- ``degrees`` about the camera's x,
-    y and z axes through the object's ``centre`` (object frame): R becomes A R, and the centre
-    stays where it was seen (t becomes t + R c - A R c)."""
-    out = [pose]
-    R, t = pose[:3, :3], pose[:3, 3]
-    for axis in np.eye(3):
-        for sign in (1.0, -1.0):
-            A = cv2.Rodrigues(axis * sign * np.radians(degrees))[0]
-            turned = pose.copy()
-            turned[:3, :3] = A @ R
-            turned[:3, 3] = t + R @ centre - A @ R @ centre
-            out.append(turned)
-    return out

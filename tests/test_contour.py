@@ -14,7 +14,6 @@ from model_export.synth import flat_coloured
 from service import geometry as geo
 from service.alignment import perturbed
 from service.contour import (ContourAlignment, ContourConfig, LineEnergy, ObjectColours, align_contour)
-from service.contour_stage import ContourStage, StageConfig, looks_one_colour, turned_starts
 from service.contour_templates import (POINTS_PER_VIEW, TEMPLATE_RENDER_PX, VIEW_SUBDIVISIONS, ContourTemplates,
                                        TemplateBuilder, renderer_depth, view_directions)
 from service.metrics import add
@@ -132,42 +131,6 @@ def test_a_solve_over_some_scales_keeps_the_start_it_is_given(demo_catalog, rend
     refused = ContourAlignment(templates(scene), scene.target, scene.K, no_turning).solve(coarse.pose, scales=(1,),
                                                                                           start=start)
     assert not refused.moved and np.array_equal(refused.pose, start)
-
-
-def test_a_flat_object_turned_beyond_the_stage_s_reach_is_found_again_by_its_several_starts(demo_catalog, renderer,
-                                                                                           templates):
-    """The stage's several starts (StageConfig.start_turn_deg) for a flat-coloured object: started
-    turned 18 degrees about the camera's x axis (and 4 % in depth off), one start alone stays far
-    off, while one of the turned starts is the true rotation and its outline explains the lines
-    best, so the stage ends on the truth."""
-    stage = ContourStage()
-    for seed in range(2):
-        scene = FlatScene(demo_catalog, renderer, OBJECTS[1], 60 + seed)
-        tmpl = templates(scene)
-        start = turned_starts(scene.true, tmpl.centre.astype(np.float64), stage.config.start_turn_deg)[2]  # -18 deg
-        start[:3, 3] *= 1.04
-        rendered = scene.render(start)
-        assert looks_one_colour(rendered.rgb, rendered.mask, stage.config.flat_chroma_std, stage.config.flat_textured_share)
-        alone = align_contour(tmpl, scene.target, scene.K, start).pose
-        colours = ObjectColours(rendered.rgb, rendered.mask, stage.config.contour)
-        several = stage.best_of_starts(ContourAlignment(tmpl, scene.target, scene.K, stage.config.contour, colours),
-                                       tmpl, start, None)
-        assert scene.error_d(several) <= 0.05 < scene.error_d(alone), (seed, scene.error_d(several), scene.error_d(alone))
-
-
-def test_looks_one_colour_tells_one_colour_from_a_print(demo_catalog, renderer):
-    """The several starts' gate: a one-colour render with its shading is flat; the same render
-    with a grey print (one chromaticity, varying grey levels) or the demo object's own texture
-    is not."""
-    scene = FlatScene(demo_catalog, renderer, OBJECTS[0], 70)
-    flat = scene.render(scene.true)
-    cfg = StageConfig()
-    assert looks_one_colour(flat.rgb, flat.mask, cfg.flat_chroma_std, cfg.flat_textured_share)
-    stripes = (np.arange(SIZE) // 3 % 2).astype(np.float64)[None, :, None]  # 3 px grey stripes
-    printed = np.clip(flat.rgb * (0.55 + 0.45 * stripes), 0, 255).astype(np.uint8)
-    assert not looks_one_colour(printed, flat.mask, cfg.flat_chroma_std, cfg.flat_textured_share)
-    textured = renderer.render([SceneItem(OBJECTS[0], scene.obj.mesh, scene.true)], scene.K, SIZE, SIZE)
-    assert not looks_one_colour(textured.rgb, textured.mask, cfg.flat_chroma_std, cfg.flat_textured_share)
 
 
 def test_the_gradient_is_the_energy_s(demo_catalog, renderer, templates):
