@@ -28,6 +28,15 @@ def probe_parser(doc: str) -> argparse.ArgumentParser:
     return parser
 
 
+def add_contour_inputs(parser: argparse.ArgumentParser, subdivisions: int) -> argparse.ArgumentParser:
+    """The contour probes' further flags: the network outputs' cache (research.probes.contour_probe
+    writes it), the folder of per-shape contour templates and their views' icosphere subdivisions."""
+    parser.add_argument("--cache", required=True, help="network outputs (.npz): written if missing, else read")
+    parser.add_argument("--templates", required=True, help="folder of per-shape template files")
+    parser.add_argument("--subdivisions", type=int, default=subdivisions)
+    return parser
+
+
 def head_driven_steps(model, prepared: list, iterations: int) -> tuple[list[np.ndarray], dict[str, np.ndarray]]:
     """The service's loop over ``prepared`` (service.pipeline.PreparedObject, one batch) with the
     pose head driving it, no readout between steps: the head's poses (4x4 T_co) after the last

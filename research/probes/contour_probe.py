@@ -25,8 +25,8 @@ import numpy as np
 from tqdm import tqdm
 
 from model_export.evaluation.objects import synthetic_objects
-from model_export.evaluation.probes import (appearance_groups, appearance_table, cached_outputs, head_driven_steps,
-                                            probe_parser, recall_table)
+from model_export.evaluation.probes import (add_contour_inputs, appearance_groups, appearance_table, cached_outputs,
+                                            head_driven_steps, probe_parser, recall_table)
 from model_export.evaluation.refiners import OnnxGMFlow
 from model_export.evaluation.shards import load_benchmark
 from model_export.evaluation.templates import BenchmarkTemplates
@@ -80,10 +80,7 @@ def parse_variants(specs: list[str]) -> dict[str, StageConfig]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = probe_parser(__doc__)
-    parser.add_argument("--cache", required=True, help="network outputs (.npz): written if missing, else read")
-    parser.add_argument("--templates", required=True, help="folder of per-shape template files")
-    parser.add_argument("--subdivisions", type=int, default=2)
+    parser = add_contour_inputs(probe_parser(__doc__), subdivisions=2)
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--variant", action="append", default=[],
                         help="name:key=value,... (StageConfig / ContourConfig fields); repeatable")

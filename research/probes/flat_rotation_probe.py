@@ -26,13 +26,14 @@ import cv2
 import numpy as np
 
 from model_export.evaluation.objects import synthetic_objects
-from model_export.evaluation.probes import appearance_groups, probe_parser
+from model_export.evaluation.probes import add_contour_inputs, appearance_groups, probe_parser
 from model_export.evaluation.refiners import OnnxGMFlow
 from model_export.evaluation.shards import load_benchmark
 from model_export.evaluation.templates import BenchmarkTemplates
 from service import geometry as geo
 from service import metrics
 from service.contour import ContourAlignment, ContourConfig, ObjectColours
+from service.contour_templates import VIEW_SUBDIVISIONS
 
 
 def turned(pose: np.ndarray, centre: np.ndarray, rotation_vector: np.ndarray) -> np.ndarray:
@@ -54,17 +55,14 @@ def depth_moved(pose: np.ndarray, by_m: float) -> np.ndarray:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = probe_parser(__doc__)
-    parser.add_argument("--cache", required=True, help="the contour probe's network outputs (.npz)")
-    parser.add_argument("--templates", required=True, help="folder of per-shape template files")
-    parser.add_argument("--subdivisions", type=int, default=3)
+    parser = add_contour_inputs(probe_parser(__doc__), subdivisions=VIEW_SUBDIVISIONS)
     parser.add_argument("--turn-deg", type=float, default=18.0)
     parser.add_argument("--appearance", default="flat",
                         help="which appearance group to probe (flat; textured; v2 sets: weak too)")
     args = parser.parse_args(argv)
 
     data = load_benchmark(args.data, args.limit)
-    cache = np.load(args.cache)
+    cache = np.load(args.cache)  # written by research.probes.contour_probe on the same --data
     probed = appearance_groups(data)[args.appearance]  # (flat ones, by default)
     store = BenchmarkTemplates(synthetic_objects(data), args.templates, max_objects=8, subdivisions=args.subdivisions)
     runner = OnnxGMFlow(args.model, 1, pose_readout="head")
