@@ -1,7 +1,7 @@
 """Probe for the contour alignment (``service.contour``): which start, which combination with the
 photometric alignment, which settings, on held-out training-split samples.
 
-After N steps of the service's loop (the head drives it), per sample: the shipped readout's
+After N steps of the service's loop (the head drives it), per sample: the visible readout's
 fit (``flow_pnp_visible``) and its photometric alignment (``flow_pnp_visible_aligned``), then
 variants of the contour stage from there, scored by ADD(-S)-0.1d recall by visible fraction and
 by appearance (flat-coloured or not: v1 sets from the render's colour spread, v2 sets from
@@ -36,7 +36,7 @@ from service.contour_stage import ContourStage, StageConfig
 from service.readout import make_readout
 
 def network_outputs(args, data) -> dict[str, np.ndarray]:
-    """Per sample after ``--iterations`` steps: the head's pose, the fit, the shipped aligned
+    """Per sample after ``--iterations`` steps: the head's pose, the fit, the aligned
     pose and the confirmed cells (padded, with their count)."""
     runner = OnnxGMFlow(args.model, args.threads, pose_readout="head")
     model = runner.model
@@ -92,7 +92,7 @@ def main(argv: list[str] | None = None) -> None:
     runner = OnnxGMFlow(args.model, 1, pose_readout="head")
     variants = parse_variants(args.variant or ["contour:"])
     n = len(data["diameter"])
-    names = ["head", "fit", "aligned (shipped)"] + list(variants)
+    names = ["head", "fit", "aligned"] + list(variants)
     correct = {v: np.zeros(n, bool) for v in names}
     seconds = {v: [] for v in variants}
     symmetric = data["symmetric"].astype(bool) if "symmetric" in data else np.zeros(n, bool)
@@ -103,10 +103,10 @@ def main(argv: list[str] | None = None) -> None:
             gt, pts = batch["pose_gt"][j].astype(np.float64), batch["points"][j].astype(np.float64)
             templates = store.get(int(batch["shape_seed"][j]))
             confirmed = cache["confirmed"][i, :cache["rendered_cells"][i]]
-            poses = {"head": cache["head"][i], "fit": cache["fit"][i], "aligned (shipped)": cache["aligned"][i]}
+            poses = {"head": cache["head"][i], "fit": cache["fit"][i], "aligned": cache["aligned"][i]}
             for name, stage_cfg in variants.items():
                 started = time.perf_counter()
-                poses[name] = ContourStage(stage_cfg).refine(p, templates, cache["aligned"][i], confirmed)
+                poses[name] = ContourStage(stage_cfg).refine(p, templates, cache["aligned"][i], confirmed).pose
                 seconds[name].append(time.perf_counter() - started)
             for v in names:
                 correct[v][i] = metrics.add_or_adds(poses[v], gt, pts, bool(symmetric[i])) < 0.1 * batch["diameter"][j]

@@ -1,14 +1,14 @@
 """Probe: can a one-dimensional search over the returned pose's depth, judged by the image
 evidence the score already computes, fix the depth errors that most failures are?
 
-After N steps of the service's loop and the shipped readout (``flow_pnp_visible_aligned``), per
+After N steps of the service's loop and the aligned readout (``flow_pnp_visible_aligned``), per
 sample the translation is scaled by s (the object's image centre stays, its image size changes
 by 1/s) over ``--scales`` values in exp([-r, r]), and each candidate is judged by
 ``service.score_features``' evidence on the one render: the outline's support on the target's
 edges (``SilhouetteEvidence``), its sharpness (support on the outline minus 2 px off it), the
 photometric cells' mean NCC (``PhotometricEvidence``), and sums of those.  The best-judged s is
 kept only where it beats s = 1 by ``--margin``.  Reported: ADD(-S)-0.1d recall by visible
-fraction and appearance for the shipped pose, each criterion, and the grid's oracle (the s
+fraction and appearance for the aligned pose, each criterion, and the grid's oracle (the s
 nearest the truth: the most a search over this grid could give).
 
     .venv/bin/python -m research.probes.depth_scale_probe --model models/gmflow-small \\
@@ -74,7 +74,7 @@ def main(argv: list[str] | None = None) -> None:
     scales = np.exp(np.linspace(-args.range, args.range, args.scales))
     unit = int(np.argmin(np.abs(np.log(scales))))
     n = len(data["diameter"])
-    names = ["aligned (shipped)", *CRITERIA, "grid oracle"]
+    names = ["aligned", *CRITERIA, "grid oracle"]
     correct = {v: np.zeros(n, bool) for v in names}
     chosen = {v: np.zeros(n) for v in CRITERIA}
     symmetric = data["symmetric"].astype(bool) if "symmetric" in data else np.zeros(n, bool)
@@ -88,7 +88,7 @@ def main(argv: list[str] | None = None) -> None:
             candidates = [scaled(cache["aligned"][i], s) for s in scales]
             judged = evidence(p, candidates)
             errors = np.array([err(c) for c in candidates])
-            correct["aligned (shipped)"][i] = errors[unit] < threshold
+            correct["aligned"][i] = errors[unit] < threshold
             correct["grid oracle"][i] = errors.min() < threshold
             for name, criterion in CRITERIA.items():
                 value = criterion(judged)
@@ -102,9 +102,9 @@ def main(argv: list[str] | None = None) -> None:
     print("\n".join(recall_table(correct, data["visib_fract"], 22)))
     print("by appearance")
     print("\n".join(appearance_table(correct, appearance_groups(data), 22)))
-    shipped = correct["aligned (shipped)"]
+    aligned = correct["aligned"]
     for name, s in chosen.items():
-        gained, lost = int((correct[name] & ~shipped).sum()), int((~correct[name] & shipped).sum())
+        gained, lost = int((correct[name] & ~aligned).sum()), int((~correct[name] & aligned).sum())
         print(f"{name}: s != 1 on {100 * np.mean(s != 1.0):.0f} % of samples; gained {gained}, lost {lost}")
 
 

@@ -9,7 +9,7 @@ probes another group):
    (``service.contour``, the stage's settings) from the true pose, from it with the depth
    0.15 d too far or too near, and turned 5 or 10 degrees about a random axis.  It says how far
    the stage's depth gets once the rotation is right.
-2. *Several starts* from the shipped readout's pose (the cache's ``aligned``): the start and the
+2. *Several starts* from the aligned readout's pose (the cache's ``aligned``): the start and the
    start turned by +- ``--turn-deg`` about each camera axis, each aligned over the coarse scales,
    the best-fitting one (the mean contour log-likelihood at its outline) then aligned at the
    finest; against the start alone and against an oracle that picks the best of the seven.
@@ -123,7 +123,7 @@ def main(argv: list[str] | None = None) -> None:
         r = np.array(rows)
         print(f"  {name:14s} ADD-0.1d {100 * np.mean(r[:, 0] < 0.1):5.1f} %   median ADD {np.median(r[:, 0]):.3f} d   "
               f"depth error median {np.median(r[:, 1]):+.3f} d, |.| {np.median(np.abs(r[:, 1])):.3f} d")
-    print(f"2. from the shipped readout's pose, +- {args.turn_deg:g} deg about the camera axes (all "
+    print(f"2. from the aligned readout's pose, +- {args.turn_deg:g} deg about the camera axes (all "
           f"{len(starts['start alone'])} samples)")
     alone, best = np.array(starts["start alone"]), np.array(starts["best fit of 7"])
     for name, hits in starts.items():
