@@ -293,8 +293,9 @@ def fit(table: dict[str, np.ndarray], l2: float = DEFAULT_L2, worse_target_pct: 
     heads, oof = {}, {}
     for name in HEADS:
         rows = real if name == "worse" else np.ones(len(fold), bool)
-        heads[name], oof[name] = fit_head(subset(table, rows), HEAD_FEATURES[name], labels.head(name)[rows],
-                                          fold[rows], l2)
+        # (a table recorded before a feature existed fits without it)
+        features = tuple(n for n in HEAD_FEATURES[name] if n in set(table["feature_names"]))
+        heads[name], oof[name] = fit_head(subset(table, rows), features, labels.head(name)[rows], fold[rows], l2)
         labels_of = labels.head(name)[rows]
         oof[name] = (oof[name], labels_of)
     real_table, real_labels = subset(table, real), Labels.of(subset(table, real))

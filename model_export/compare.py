@@ -13,6 +13,12 @@ two recalls measured on the same samples are not independent.  So, for all sampl
 each visible-fraction bin, this prints both recalls, the discordant pairs (samples that only A,
 or only B, gets below the ADD threshold) and the exact two-sided McNemar p-value: the binomial
 probability of a split at least that uneven if A and B were equally good.
+
+With ``--score`` it also compares the two evaluations' scores (each file's ``score``, that of
+its default N, judged against ADD below the threshold at the first ``--iterations`` N): AUROC
+and ECE (10 equal-width bins) of each, and B's differences from A with 95 % intervals from a
+paired bootstrap (samples drawn with replacement, the same draws for both), since an ECE on a
+few hundred samples moves by a few hundredths from one draw to the next.
 """
 
 from __future__ import annotations
@@ -23,7 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from model_export.evaluation.report import visibility_masks
+from model_export.evaluation.calibration import expected_calibration_error
+from model_export.evaluation.report import auroc, visibility_masks
 from model_export.textures import APPEARANCE_CLASSES
 from model_export.sweeps import markdown_table
 
@@ -36,7 +43,7 @@ def load_errors(path: str | Path) -> dict[str, np.ndarray]:
         missing = [k for k in ("add", "diameter", "visib") if k not in z.files]
         if missing:
             raise ValueError(f"{path}: no {', '.join(missing)} (not an evaluation errors file)")
-        return {k: z[k] for k in ("add", "diameter", "visib")}
+        return {k: z[k] for k in ("add", "diameter", "visib", "score") if k in z.files}
 
 
 def mcnemar_exact(only_a: int, only_b: int) -> float:
@@ -91,6 +98,36 @@ def paired_rows(a: dict[str, np.ndarray], b: dict[str, np.ndarray], iterations: 
     return rows
 
 
+def score_comparison(a: dict[str, np.ndarray], b: dict[str, np.ndarray], iterations: int, threshold: float = 0.1,
+                     resamples: int = 2000, seed: int = 0) -> list[dict]:
+    """Rows (AUROC, ECE) of each file's score against ADD < ``threshold`` d at N = ``iterations``,
+    with B - A and its 95 % paired-bootstrap interval."""
+    for name, e in (("A", a), ("B", b)):
+        if "score" not in e:
+            raise ValueError(f"{name} has no per-sample score (an errors file written before the score was kept)")
+    paired_rows(a, b, iterations, threshold)  # the same samples, the N column present
+    ok = [e["add"][:, iterations] < threshold * e["diameter"] for e in (a, b)]
+    scores = [e["score"] for e in (a, b)]
+    metrics = {"AUROC": auroc, "ECE": expected_calibration_error}
+    rng = np.random.default_rng(seed)
+    n = len(ok[0])
+    draws = [rng.integers(0, n, n) for _ in range(resamples)]
+    rows = []
+    for name, metric in metrics.items():
+        value_a, value_b = (float(metric(s, y)) for s, y in zip(scores, ok))
+        diffs = np.array([metric(scores[1][i], ok[1][i]) - metric(scores[0][i], ok[0][i]) for i in draws])
+        low, high = np.percentile(diffs, [2.5, 97.5])
+        rows.append({"metric": name, "a": value_a, "b": value_b, "diff": value_b - value_a,
+                     "low": float(low), "high": float(high)})
+    return rows
+
+
+def score_markdown(rows: list[dict], label_a: str, label_b: str) -> str:
+    header = ["score", label_a, label_b, f"{label_b} - {label_a}", "95 % interval (paired bootstrap)"]
+    return markdown_table(header, [[r["metric"], f"{r['a']:.4f}", f"{r['b']:.4f}", f"{r['diff']:+.4f}",
+                                    f"{r['low']:+.4f} to {r['high']:+.4f}"] for r in rows])
+
+
 def markdown(rows: list[dict], label_a: str, label_b: str, threshold: float) -> str:
     fmt = lambda x: "n/a" if x is None else f"{x:.1f}"
     fmt_p = lambda p: "< 0.001" if p < 0.001 else f"{p:.3f}"
@@ -110,12 +147,19 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--labels", default="A,B", help="two comma-separated column labels")
     parser.add_argument("--data", default="", help="the benchmark's shard folder: rows by appearance class too "
                                                    "(generator-v2 sets)")
+    parser.add_argument("--score", action="store_true",
+                        help="also the scores' AUROC and ECE, with paired-bootstrap intervals of B - A")
     args = parser.parse_args(argv)
     label_a, _, label_b = args.labels.partition(",")
+    label_b = label_b or "B"
     a, b = load_errors(args.a), load_errors(args.b)
     appearance = shard_appearance(args.data, len(a["add"])) if args.data else None
-    rows = [r for n in args.iterations.split(",") for r in paired_rows(a, b, int(n), args.threshold, appearance)]
-    print(markdown(rows, label_a, label_b or "B", args.threshold))
+    iterations = [int(n) for n in args.iterations.split(",")]
+    rows = [r for n in iterations for r in paired_rows(a, b, n, args.threshold, appearance)]
+    print(markdown(rows, label_a, label_b, args.threshold))
+    if args.score:
+        print()
+        print(score_markdown(score_comparison(a, b, iterations[0], args.threshold), label_a, label_b))
 
 
 if __name__ == "__main__":

@@ -21,6 +21,10 @@ ones reach 64 %.  What does not need texture is the silhouette, and it fixes the
   scale (pixels per line segment: 4, 2, 1).  A step is kept only where the outline it gives
   explains its lines better (the mean log-likelihood ratio of a contour exactly at the outline
   against none, :meth:`ContourAlignment._state`); else it is retried with more regularisation.
+  A scale ends early once a kept step moved the outline by less than ``converged_px`` per
+  segment: on 120 held-out samples that took the stage from 12.2-13.7 to 9.4-10.5 ms per
+  object, the poses a median 0.005 d from those of every iteration, none changing which side
+  of 0.1 d it falls on.
 
 Occlusion: a line whose object side is hidden must not pull.  Four signals, all per line: the
 cells the network's flow confirmed (``service.readout.confirmed_cells``: where a textured object
@@ -59,6 +63,9 @@ _STEP_WINDOW = 3  # segments either side of a candidate contour where the smooth
 class ContourConfig:
     scales: tuple[int, ...] = (4, 2, 1)  # px per line segment, coarse to fine (colour models once per scale)
     iterations_per_scale: int = 3  # accepted Newton steps per scale, each on lines through the current outline
+    # a scale ends early once an accepted step moved the outline by less than this many px per
+    # line segment (its scale): the remaining steps would move it less still (0: every iteration)
+    converged_px: float = 0.3
     max_retries: int = 2  # a step that does not explain the lines better is retried with 4x the regularisation
     fit_floor: float = 5.0  # nats: the most one line can lower the fit (a hidden or cluttered line)
     max_lines: int = 100  # correspondence lines (template points used, evenly along the outline)
@@ -309,6 +316,8 @@ class _RoundState:
     used: int  # lines of positive weight
     fit: float  # mean log-likelihood ratio (nats per line) of a contour at the outline against none
     evidence: float  # mean log-likelihood ratio of the best contour location against none
+    centred: float  # share of the lines in the crop whose contour lies within a segment of the outline
+    line_share: float  # used / outline lines: how much of the outline the lines could weigh
 
 
 @dataclass(frozen=True)
@@ -318,6 +327,11 @@ class ContourResult:
     evidence: float  # mean evidence (nats per line) at the finest scale, over the lines that lie in the crop
     moved: bool  # False: the start pose was kept (too few lines, or a move past the limits)
     fit: float = -np.inf  # mean log-likelihood ratio of a contour at the final outline (nats per line)
+    # at the final outline (0 where the start was kept): share of the lines in the crop whose
+    # contour lies within a segment of the outline, and of the outline's lines that were used
+    centred: float = 0.0
+    line_share: float = 0.0
+    started_at: np.ndarray | None = None  # 4x4 T_co the alignment started from
 
 
 class ContourAlignment:
@@ -341,6 +355,12 @@ class ContourAlignment:
 
     def radius_px(self, pose: np.ndarray) -> float:
         return float(self.K[0, 0] * 0.5 * self.templates.diameter / max(pose[2, 3], 1e-6))
+
+    def outline_motion_px(self, pose: np.ndarray, step: np.ndarray) -> float:
+        """About how far (crop px) the update ``step`` (``perturbed``'s parameters) moves the
+        outline at ``pose``, at most: the image shift, plus the rotation and the depth change
+        times the object's radius in the image."""
+        return float(np.hypot(step[3], step[4]) + self.radius_px(pose) * (np.linalg.norm(step[:3]) + abs(step[5])))
 
     def regulariser(self, pose: np.ndarray) -> np.ndarray:
         """(6, 6) Tikhonov term: ``tikhonov`` per px^2 of outline motion that each parameter causes."""
@@ -390,6 +410,7 @@ class ContourAlignment:
         ``pose``) is the pose the result is judged plausible against and kept where it is not."""
         cfg = self.config
         start = pose if start is None else start
+        initial = pose
         moved_by = np.zeros(6)  # the update so far (sum of steps: the prior's argument)
         state = None
         for scale in cfg.scales if scales is None else scales:
@@ -397,9 +418,12 @@ class ContourAlignment:
             posterior = self.colours.fit(outline, self.shown(outline))
             state = self._state(pose, posterior, scale, visibility, outline)
             if state is None:
-                return ContourResult(start, 0, 0.0, False)
+                return ContourResult(start, 0, 0.0, False, started_at=initial)
             damping = 1.0
+            converged = False
             for _ in range(cfg.iterations_per_scale):
+                if converged:
+                    break
                 step = self._step(state, pose, damping, prior, moved_by)
                 if step is None:
                     break
@@ -407,6 +431,7 @@ class ContourAlignment:
                     candidate = perturbed(pose, step, self.K)
                     trial = self._state(candidate, posterior, scale, visibility)
                     if trial is not None and trial.fit > state.fit:
+                        converged = self.outline_motion_px(pose, step) < cfg.converged_px * scale
                         pose, state, moved_by = candidate, trial, moved_by + step
                         damping = max(damping / 2.0, 0.25)
                         break
@@ -418,8 +443,21 @@ class ContourAlignment:
                     break  # no step explains the lines better: converged at this scale
         if state is None or not self._plausible(start, pose):
             return ContourResult(start, 0 if state is None else state.used,
-                                 0.0 if state is None else state.evidence, False, -np.inf)
-        return ContourResult(pose, state.used, state.evidence, True, state.fit)
+                                 0.0 if state is None else state.evidence, False, -np.inf, started_at=initial)
+        return ContourResult(pose, state.used, state.evidence, True, state.fit, state.centred, state.line_share,
+                             started_at=initial)
+
+    def assess(self, pose: np.ndarray, visibility: VisibilityEvidence | None = None) -> ContourResult:
+        """How well the outline at ``pose`` explains the image, at the finest scale, without moving
+        it (``moved`` False where too few lines are usable): what :meth:`solve` reports about its
+        result, for a pose from elsewhere."""
+        scale = self.config.scales[-1]
+        outline = self.outline(pose)
+        state = self._state(pose, self.colours.fit(outline, self.shown(outline)), scale, visibility, outline)
+        if state is None:
+            return ContourResult(pose, 0, 0.0, False, started_at=pose)
+        return ContourResult(pose, state.used, state.evidence, True, state.fit, state.centred, state.line_share,
+                             started_at=pose)
 
     def _state(self, pose: np.ndarray, posterior: ColourPosterior, scale: int,
                visibility: VisibilityEvidence | None, outline: Outline | None = None) -> _RoundState | None:
@@ -439,7 +477,8 @@ class ContourAlignment:
         counted = lines.valid
         fit = float(np.maximum(lines.at_centre[counted], -cfg.fit_floor).mean())
         evidence = float(lines.evidence[counted].mean())
-        return _RoundState(outline, lines, weights, used, fit, evidence)
+        centred = float((np.abs(lines.mean[counted]) <= scale).mean())
+        return _RoundState(outline, lines, weights, used, fit, evidence, centred, used / len(outline.uv))
 
     def _step(self, state: _RoundState, pose: np.ndarray, damping: float, prior: ContourPrior | None,
               moved_by: np.ndarray) -> np.ndarray | None:

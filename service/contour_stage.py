@@ -22,7 +22,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from service.alignment import AlignmentConfig, PhotometricAlignment, usable_pixels
-from service.contour import ContourConfig, ContourPrior, ObjectColours, VisibilityEvidence, align_contour
+from service.contour import (ContourAlignment, ContourConfig, ContourPrior, ContourResult, ObjectColours,
+                             VisibilityEvidence, align_contour)
 from service.contour_templates import ContourTemplates
 
 if TYPE_CHECKING:
@@ -46,19 +47,31 @@ class ContourStage:
         self.config = config
 
     def refine(self, p: PreparedObject, templates: ContourTemplates, start: np.ndarray,
-               confirmed: np.ndarray | None) -> np.ndarray:
-        """The pose after the contour stage from ``start`` (4x4 T_co, the photometric alignment's
-        result); ``confirmed`` (C,) the cells the image confirms (None: unknown)."""
+               confirmed: np.ndarray | None) -> ContourResult:
+        """The contour stage from ``start`` (4x4 T_co, the photometric alignment's result): its
+        pose and how well the outline there explains the image (the score's contour features);
+        ``confirmed`` (C,) the cells the image confirms (None: unknown)."""
         cfg = self.config
         cells = None if confirmed is None or confirmed.sum() < cfg.contour.min_confirmed_cells else confirmed
         weight = cfg.photometric_weight if cells is not None else cfg.photometric_weight_unconfirmed
         prior = self.photometric_prior(p, start, cells, weight) if weight > 0 else None
-        visibility = None
-        if confirmed is not None:
-            visibility = VisibilityEvidence(p.projector.coarse_mask, confirmed, p.target.initial_pose, p.K_crop,
-                                            p.projector.stride, cfg.contour)
         colours = ObjectColours(p.render_rgb, p.mask, cfg.contour)
-        return align_contour(templates, p.target_crop, p.K_crop, start, visibility, prior, cfg.contour, colours).pose
+        return align_contour(templates, p.target_crop, p.K_crop, start, self.visibility(p, confirmed), prior,
+                             cfg.contour, colours)
+
+    def assess(self, p: PreparedObject, templates: ContourTemplates, pose: np.ndarray,
+               confirmed: np.ndarray | None) -> ContourResult:
+        """How well the outline at ``pose`` explains the image, as :meth:`refine` reports it for its
+        result, without moving the pose (``ContourAlignment.assess``)."""
+        colours = ObjectColours(p.render_rgb, p.mask, self.config.contour)
+        alignment = ContourAlignment(templates, p.target_crop, p.K_crop, self.config.contour, colours)
+        return alignment.assess(pose, self.visibility(p, confirmed))
+
+    def visibility(self, p: PreparedObject, confirmed: np.ndarray | None) -> VisibilityEvidence | None:
+        if confirmed is None:
+            return None
+        return VisibilityEvidence(p.projector.coarse_mask, confirmed, p.target.initial_pose, p.K_crop,
+                                  p.projector.stride, self.config.contour)
 
     def photometric_prior(self, p: PreparedObject, pose: np.ndarray, cells: np.ndarray | None,
                           weight: float) -> ContourPrior | None:

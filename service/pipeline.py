@@ -28,6 +28,7 @@ from service.batching import BatchingConfig, DynamicBatcher
 from service.calibration import Scorer, make_scorer
 from service.catalog import ObjectCatalog, ObjectModel
 from service.classical import ClassicalConfig, ClassicalRefiner, RigidObject, polish_config
+from service.contour import ContourResult
 from service.contour_templates import TEMPLATE_RENDER_PX, ContourTemplates, mesh_templates, renderer_depth
 from service.errors import InvalidArgument
 from service.model import OnnxRefinerModel
@@ -178,6 +179,7 @@ class RefinementLoop:
         flow_inter = flow
         pose_flows: list[np.ndarray | None] = [None] * b  # coarse flow induced by the current pose
         confirmed: list[np.ndarray | None] = [None] * b  # the cells the last reading's image confirms, if it needed them
+        contours: list[ContourResult | None] = [None] * b  # the last contour stage's outcome, where it ran
         for k in range(iterations):
             check()
             with times.stage("step"):
@@ -211,12 +213,14 @@ class RefinementLoop:
             if self.readout.contours(k + 1) and (return_trace or k == iterations - 1):
                 with times.stage("contour"):
                     for i, p in enumerate(prepared):
-                        reported[i] = self.readout.contour(p, reported[i], confirmed[i])
+                        contours[i] = self.readout.contour(p, reported[i], confirmed[i])
+                        if contours[i] is not None:
+                            reported[i] = contours[i].pose
                         if return_trace:
                             traces[i][-1] = reported[i].copy()
         with times.stage("score"):
             results = [self._scored(p, reported[i], poses[i], before_last[i], flow_inter[i], confirmed[i],
-                                    pose_flows[i], traces[i]) if iterations else
+                                    pose_flows[i], traces[i], contours[i]) if iterations else
                        RefinementResult(p.target.object_id, reported[i], traces[i], 0.0, float("nan"),
                                         never_worse=p.target.never_worse)
                        for i, p in enumerate(prepared)]
@@ -224,12 +228,12 @@ class RefinementLoop:
 
     def _scored(self, p: PreparedObject, pose: np.ndarray, head_pose: np.ndarray, before_last: np.ndarray,
                 flow_inter: np.ndarray, confirmed: np.ndarray | None, head_flow: np.ndarray,
-                trace: list[np.ndarray]) -> RefinementResult:
+                trace: list[np.ndarray], contour: ContourResult | None = None) -> RefinementResult:
         """One object's result: the scorer's assessment of the returned pose, and the start pose
         instead where the target asks for the never-worse guard and the start is judged better."""
         # the head's reported pose has its flow already (the last projection)
         inputs = score_inputs(p, pose, head_pose, before_last, flow_inter, confirmed,
-                              head_flow if self.readout.reports_head_pose else None)
+                              head_flow if self.readout.reports_head_pose else None, contour)
         verdict = self.scorer.assess(inputs)
         result = RefinementResult(p.target.object_id, pose, trace, verdict.score, inputs.consistency_px,
                                   initial_better=verdict.initial_better, never_worse=p.target.never_worse)
@@ -436,10 +440,11 @@ class RefinementPipeline:
 
 def score_inputs(p: PreparedObject, pose: np.ndarray, head_pose: np.ndarray, before_last: np.ndarray,
                  flow_inter: np.ndarray, confirmed: np.ndarray | None = None,
-                 pose_flow: np.ndarray | None = None) -> ScoreInputs:
+                 pose_flow: np.ndarray | None = None, contour: ContourResult | None = None) -> ScoreInputs:
     """What the score stage assesses for ``pose`` (4x4 T_co) of ``p``: the head's pose after and
     before the last step, the last step's ``flow_inter`` (2, S/s, S/s), the confirmed cells and
-    the pose's coarse flow (S/s, S/s, 2), both computed here unless given, and the former score."""
+    the pose's coarse flow (S/s, S/s, 2), both computed here unless given, the former score, and
+    the contour stage's outcome where it ran."""
     if confirmed is None:  # the readout did not need them; the score does
         confirmed = confirmed_cells(p.projector, flow_inter, p.render_rgb, p.target_crop)
     if pose_flow is None:
@@ -448,7 +453,7 @@ def score_inputs(p: PreparedObject, pose: np.ndarray, head_pose: np.ndarray, bef
     # the start pose induces no flow on its own render: its former score, should the guard return it
     initial_score, _ = confirmed_score(flow_inter, np.zeros_like(pose_flow), p.projector, confirmed)
     return ScoreInputs(p, pose, head_pose, before_last, flow_inter, confirmed, pose_flow, consistency, score,
-                       p.target.symmetric, initial_score)
+                       p.target.symmetric, initial_score, contour)
 
 
 def object_score(p: PreparedObject, pose: np.ndarray, flow_inter: np.ndarray, confirmed: np.ndarray | None = None,

@@ -36,6 +36,7 @@ import numpy as np
 
 from service import geometry as geo
 from service.alignment import align_pose
+from service.contour import ContourResult
 from service.contour_stage import ContourStage
 
 if TYPE_CHECKING:
@@ -173,9 +174,10 @@ class Readout:
         """Whether :meth:`contour` refines step ``step``'s (aligned) readings."""
         return False
 
-    def contour(self, p: PreparedObject, pose: np.ndarray, confirmed: np.ndarray | None) -> np.ndarray:
-        """``pose`` refined against the object's silhouette (only called where :meth:`contours`)."""
-        return pose
+    def contour(self, p: PreparedObject, pose: np.ndarray, confirmed: np.ndarray | None) -> ContourResult | None:
+        """``pose`` refined against the object's silhouette, and how well the outline explains the
+        image there (only called where :meth:`contours`); None: ``pose`` stays, unassessed."""
+        return None
 
 
 _REGISTERED: dict[str, type[Readout]] = {}
@@ -258,7 +260,7 @@ class ContourAlignedVisibleFlowPnPReadout(AlignedVisibleFlowPnPReadout):
 
     def contour(self, p, pose, confirmed):
         if p.contour_templates is None:
-            return pose
+            return None
         return self.stage.refine(p, p.contour_templates, pose, confirmed)
 
 

@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 from service import geometry as geo
+from service.contour import ContourResult
 from service.readout import VISIBLE_NCC_THRESHOLD
 
 if TYPE_CHECKING:
@@ -64,6 +65,19 @@ FEATURE_NAMES = (
     # max(textured_share - photo_share, 0): texture the render shows that the image does not (a
     # textured object without photometric support is not there, however still the flow was)
     "textured_unconfirmed",
+    # the contour stage's outcome at the returned pose (all 0 where the readout has no contour stage):
+    # how well a contour exactly at the outline explains the lines' colours (nats per line), how much
+    # better the best location along each line does (a gap: the outline is off the image's contour),
+    # the share of lines whose contour lies within a segment of the outline, the share of the
+    # outline's lines it could use (the rest hidden, off the crop or without a contour), how far it
+    # moved the photometric alignment's pose (crop px), and whether the returned pose goes
+    # unassessed by it: the stage kept its start (refused its result) or did not run
+    "contour_fit",
+    "contour_fit_gap",
+    "contour_centred",
+    "contour_line_share",
+    "contour_shift_log",
+    "contour_kept",
 )
 
 # The features that measure the start pose or the way from it.  The score of a returned pose
@@ -89,6 +103,7 @@ class ScoreInputs:
     consistency_score: float  # the former score
     symmetric: bool = False  # the object has symmetries (RefineTarget.symmetric)
     initial_consistency_score: float = 0.0  # the former score of the start pose (its flow is zero)
+    contour: ContourResult | None = None  # the contour stage's outcome, where the readout ran it
 
 
 class PhotometricEvidence:
@@ -255,10 +270,13 @@ def score_features(inputs: ScoreInputs) -> np.ndarray:
     photo_share_0, photo_ncc_0 = _share_and_mean(evidence.cell_ncc_at_start())
     step = max(1, len(projector.points) // MOTION_POINTS)
     points_h = np.concatenate([projector.points[::step], np.ones((len(projector.points[::step]), 1))], axis=1)
-    # how far apart: the head's and the returned pose, the head before and after the last step, the start and the returned
-    head_gap, last_step, correction = point_motion_px(
-        points_h, p.K_crop, np.stack([inputs.pose, inputs.head_pose, inputs.previous_head_pose, start]),
-        [(1, 0), (2, 1), (3, 0)])
+    contour = inputs.contour
+    contour_start = contour.started_at if contour is not None and contour.started_at is not None else inputs.pose
+    # how far apart: the head's and the returned pose, the head before and after the last step, the
+    # start and the returned, the contour stage's start and the returned
+    head_gap, last_step, correction, contour_shift = point_motion_px(
+        points_h, p.K_crop, np.stack([inputs.pose, inputs.head_pose, inputs.previous_head_pose, start, contour_start]),
+        [(1, 0), (2, 1), (3, 0), (4, 0)])
     ratio = inputs.pose[2, 3] / start[2, 3]
     cells = int(projector.coarse_mask.sum())
     texture = evidence.textured_share()
@@ -285,7 +303,18 @@ def score_features(inputs: ScoreInputs) -> np.ndarray:
         *edge_features(silhouette, inputs.pose),
         float(inputs.symmetric),
         max(texture - photo_share, 0.0),
+        *contour_features(contour, contour_shift),
     ])
+
+
+def contour_features(contour: ContourResult | None, shift_px: float) -> tuple[float, ...]:
+    """(contour_fit, contour_fit_gap, contour_centred, contour_line_share, contour_shift_log,
+    contour_kept): all but the last 0, the last 1, where the stage did not run or kept its start
+    (the outline it measured is not the returned pose's)."""
+    if contour is None or not contour.moved or not np.isfinite(contour.fit):
+        return 0.0, 0.0, 0.0, 0.0, 0.0, 1.0
+    return (contour.fit, max(contour.evidence - contour.fit, 0.0), contour.centred, contour.line_share,
+            _log_px(shift_px), 0.0)
 
 
 EDGE_SHIFTS = np.array([[0, 0], [2, 0], [-2, 0], [0, 2], [0, -2]], np.intp)  # the outline as is, then 2 px off

@@ -72,3 +72,25 @@ def test_paired_rows_by_appearance_class_from_the_shards(tmp_path) -> None:
     assert rows["appearance flat"]["only_b"] == 1 and rows["appearance weak"]["only_a"] == 0
     with pytest.raises(ValueError, match="holds 7 samples"):
         compare.shard_appearance(tmp_path, 8)
+
+
+def test_score_comparison_bounds_the_difference_by_a_paired_bootstrap(tmp_path, capsys) -> None:
+    """A score that separates right from wrong against one that is noise: B's AUROC gain is
+    positive with an interval above 0; a file against itself differs by exactly 0."""
+    rng = np.random.default_rng(1)
+    ok = list(rng.random(200) < 0.4)
+    a, b = _errors(ok, [0.9] * 200), _errors(ok, [0.9] * 200)
+    a["score"] = rng.random(200)
+    b["score"] = np.where(ok, 0.7, 0.3) + 0.1 * rng.random(200)
+    rows = {r["metric"]: r for r in compare.score_comparison(a, b, iterations=4, resamples=300)}
+    assert rows["AUROC"]["b"] == pytest.approx(1.0) and rows["AUROC"]["low"] > 0.2
+    assert rows["AUROC"]["low"] <= rows["AUROC"]["diff"] <= rows["AUROC"]["high"]
+    same = compare.score_comparison(a, a, iterations=4, resamples=50)
+    assert all(r["diff"] == 0.0 and r["low"] == 0.0 == r["high"] for r in same)
+    with pytest.raises(ValueError, match="no per-sample score"):
+        compare.score_comparison(_errors(ok, [0.9] * 200), b, iterations=4)
+    for name, e in (("a", a), ("b", b)):
+        (tmp_path / name).mkdir()
+        np.savez(tmp_path / name / "errors.npz", **e)
+    compare.main([str(tmp_path / "a"), str(tmp_path / "b"), "--score", "--labels", "noise,sharp"])
+    assert "| score | noise | sharp | sharp - noise | 95 % interval (paired bootstrap) |" in capsys.readouterr().out

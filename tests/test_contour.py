@@ -133,6 +133,67 @@ def test_a_solve_over_some_scales_keeps_the_start_it_is_given(demo_catalog, rend
     assert not refused.moved and np.array_equal(refused.pose, start)
 
 
+def test_a_scale_ends_once_its_steps_no_longer_move_the_outline(demo_catalog, renderer, templates):
+    """ContourConfig.converged_px: once an accepted step moves the outline by less than that
+    (per segment), the scale's remaining iterations are skipped: fewer line evaluations, and
+    the pose within 0.01 d of the one every iteration reaches."""
+    default = ContourConfig()
+    assert default.converged_px > 0
+    for seed in range(2):
+        scene = FlatScene(demo_catalog, renderer, OBJECTS[1], 80 + seed)
+        start = scene.start()
+        evaluations, poses = {}, {}
+        for px in (0.0, default.converged_px):
+            alignment = ContourAlignment(templates(scene), scene.target, scene.K, replace(default, converged_px=px))
+            calls, distributions = [], alignment.lines.distributions
+            alignment.lines.distributions = lambda *args, calls=calls, f=distributions: calls.append(1) or f(*args)
+            poses[px] = alignment.solve(start).pose
+            evaluations[px] = len(calls)
+        assert evaluations[default.converged_px] < evaluations[0.0], evaluations
+        assert add(poses[default.converged_px], poses[0.0], scene.obj.points) / scene.obj.info.diameter < 0.01
+
+
+def test_the_outcome_says_how_well_the_outline_explains_the_image(demo_catalog, renderer, templates):
+    """ContourResult's fit, centred and line shares (the score's contour features): higher where
+    the object is where the pose puts it than where the image shows it 15 % of the crop away,
+    and the pose the stage started from kept."""
+    compared = 0
+    for seed in range(2):
+        scene = FlatScene(demo_catalog, renderer, OBJECTS[0], 90 + seed)
+        start = scene.start()
+        right = align_contour(templates(scene), scene.target, scene.K, start)
+        shifted = np.roll(scene.target, int(0.15 * SIZE), axis=1)
+        shifted[:, : int(0.15 * SIZE)] = BACKGROUND
+        wrong = align_contour(templates(scene), shifted, scene.K, start)
+        assert np.array_equal(right.started_at, start) and np.array_equal(wrong.started_at, start)
+        assert right.moved and 0.0 < right.line_share <= 1.0
+        if wrong.moved:  # (a wrong object's result is refused as often as not)
+            assert wrong.fit < right.fit and wrong.centred < right.centred, (right, wrong)
+            compared += 1
+    assert compared
+
+
+def test_the_score_sees_the_contour_stage_only_where_the_readout_runs_it(demo_catalog, renderer, templates):
+    from model_export.calibrate import RecordingScorer  # noqa: PLC0415 - the recording scorer, for this test
+    from service.score_features import FEATURE_NAMES  # noqa: PLC0415
+
+    model = OnnxRefinerModel(model_dir(), intra_op_threads=1)
+    scene = FlatScene(demo_catalog, renderer, OBJECTS[1], 60)
+    start = scene.start()
+    render = scene.render(start)
+    contour = [FEATURE_NAMES.index(n) for n in FEATURE_NAMES if n.startswith("contour_")]
+    for readout in ("flow_pnp_visible_aligned", "flow_pnp_visible_aligned_contour"):
+        recorder = RecordingScorer()
+        prepared = prepare_rendered(RefineTarget(OBJECTS[1], start), scene.K, scene.target, render.rgb,
+                                    render.depth, contour_templates=templates(scene))
+        RefinementLoop(model, readout, scorer=recorder).iterate([prepared], 4)
+        features = recorder.features[0][contour]
+        if readout.endswith("_contour"):  # assessed: contour_kept 0, the rest measured
+            assert features[:-1].any() and features[-1] == 0.0 and np.isfinite(features).all(), features
+        else:  # unassessed
+            assert not features[:-1].any() and features[-1] == 1.0, features
+
+
 def test_the_gradient_is_the_energy_s(demo_catalog, renderer, templates):
     """LineEnergy's analytic gradient against central differences in ``perturbed``'s parameters."""
     scene = FlatScene(demo_catalog, renderer, OBJECTS[0], 5)

@@ -20,9 +20,12 @@ from model_export.evaluation.templates import BenchmarkTemplates
 from service import geometry as geo
 from service.calibration import (CALIBRATED_KIND, CALIBRATION_FILE, CONSISTENCY_KIND, CalibratedScorer,
                                  ScoreCalibration, make_scorer)
+from service.contour_stage import ContourStage
+from service.contour_templates import TEMPLATE_RENDER_PX, mesh_templates, renderer_depth
 from service.errors import ModelError
 from service.model import OnnxRefinerModel
 from service.pipeline import RefinementLoop, RefineTarget, prepare_rendered, score_inputs
+from service.readout import make_readout
 from service.rendering import FIXED_LIGHTING, Renderer, SceneItem
 from service.score_features import FEATURE_NAMES, POSE_FEATURES
 from tests.support import ServerProcess, make_scenes
@@ -112,16 +115,26 @@ class _InputsRecorder(RecordingScorer):
         return self.scorer.assess(inputs)
 
 
-def test_the_true_pose_scores_above_a_pose_20_degrees_off(model, scene_inputs):
+def test_the_true_pose_scores_above_a_pose_20_degrees_off(model, scene_inputs, demo_catalog):
     """The same image, render and network flow, scored for two poses: the truth, and the truth
-    turned 20 degrees about the object's origin (head and readout agreeing on it)."""
+    turned 20 degrees about the object's origin (head and readout agreeing on it, and for a
+    readout with the contour stage, its outline assessed at that pose)."""
     inputs, truth, _ = scene_inputs
-    scorer = CalibratedScorer(ScoreCalibration.load(model.dir / CALIBRATION_FILE))
+    calibration = ScoreCalibration.load(model.dir / CALIBRATION_FILE)
+    scorer = CalibratedScorer(calibration)
     turned = geo.make_pose(geo.euler_to_matrix(np.radians([20.0, 0.0, 0.0])) @ truth[:3, :3], truth[:3, 3])
     p = inputs.prepared
+    readout = make_readout(calibration.pose_readout)
+    templates = None
+    if readout.needs_contour_templates:
+        mesh = demo_catalog.get(p.target.object_id).mesh
+        with Renderer(TEMPLATE_RENDER_PX, TEMPLATE_RENDER_PX) as renderer:
+            templates = mesh_templates(mesh, renderer_depth(renderer, ("templates", p.target.object_id), mesh))
 
     def score(pose):
-        return scorer.assess(score_inputs(p, pose, pose, pose, inputs.flow_inter, inputs.confirmed)).score
+        contour = ContourStage().assess(p, templates, pose, inputs.confirmed) if templates is not None else None
+        return scorer.assess(score_inputs(p, pose, pose, pose, inputs.flow_inter, inputs.confirmed,
+                                          contour=contour)).score
 
     assert score(truth) > 0.5 > score(turned), (score(truth), score(turned))
     assert score(truth) > score(turned) + 0.3
