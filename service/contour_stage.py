@@ -68,6 +68,7 @@ class ContourStage:
         return alignment.assess(pose, self.visibility(p, confirmed))
 
     def visibility(self, p: PreparedObject, confirmed: np.ndarray | None) -> VisibilityEvidence | None:
+        """Which outline points the flow's confirmed cells vouch for (None without them)."""
         if confirmed is None:
             return None
         return VisibilityEvidence(p.projector.coarse_mask, confirmed, p.target.initial_pose, p.K_crop,
