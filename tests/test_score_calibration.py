@@ -83,7 +83,11 @@ def test_the_held_out_table_is_what_the_score_stage_computes(model, held_out, sh
     loop.iterate(prepared, int(held_out["iterations"]))
     rows = [int(np.flatnonzero((held_out["source"] == s) & (held_out["index"] == i))[0])
             for s, i in zip(samples["table_source"], samples["table_index"])]
-    np.testing.assert_allclose(np.stack(recorder.features), held_out["features"][rows], rtol=1e-4, atol=1e-4)
+    # The table was recorded on an AVX2 machine; other CPUs (AVX-512 kernels in onnxruntime, the
+    # software rasteriser's JIT) differ in float32's last bits, and the contour stage's Newton
+    # steps carry that to ~1e-3 of its features (measured: 2e-3 relative at most, 1e-4 elsewhere).
+    # A feature computed from other inputs than the served ones is off by far more.
+    np.testing.assert_allclose(np.stack(recorder.features), held_out["features"][rows], rtol=1e-2, atol=1e-3)
 
 
 @pytest.fixture(scope="module")
