@@ -33,12 +33,16 @@ class RefinementStack:
         model = OnnxRefinerModel(cfg.model, cfg.ort_threads, cfg.providers)
         catalog = ObjectCatalog(cfg.objects, max_cache_bytes=cfg.mesh_cache_mb * 2**20)
         size = model.spec.input_size
+        try:
+            template_cache = TemplateCache(cfg.template_cache or None)
+        except ValueError as exc:
+            raise ValueError(f"--template-cache: {exc}") from None
         # the pipeline makes its polish and contour-template pools itself (their own sizes)
         pipeline = RefinementPipeline(model, catalog, RendererPool(size, size),
                                       pose_readout=cfg.pose_readout or None,
                                       batching=BatchingConfig(cfg.max_batch, cfg.max_batch_delay_ms / 1e3),
                                       observe_batch=observe_batch,
-                                      template_cache=TemplateCache(cfg.template_cache or None))
+                                      template_cache=template_cache)
         return cls(model, catalog, pipeline)
 
     @property

@@ -76,16 +76,17 @@ def geometry_key(vertices: np.ndarray, faces: np.ndarray, subdivisions: int = VI
 
 
 class TemplateCache:
-    """A folder of templates, one file per mesh geometry (see the module's docstring); without a
-    folder, it only builds.  ``hits`` and ``builds`` count the objects whose templates were read
-    and rendered (the server's metrics)."""
+    """A folder of templates, one file per mesh geometry and ``subdivisions`` (see the module's
+    docstring); without a folder, it only builds.  ``hits`` and ``builds`` count the objects whose
+    templates were read and rendered (the server's metrics)."""
 
-    def __init__(self, folder: str | Path | None) -> None:
+    def __init__(self, folder: str | Path | None, subdivisions: int = VIEW_SUBDIVISIONS) -> None:
         self.folder = Path(folder) if folder else None
         if self.folder is not None:
             self.folder.mkdir(parents=True, exist_ok=True)
             if not os.access(self.folder, os.W_OK):
-                raise ValueError(f"--template-cache {self.folder} is not writable")
+                raise ValueError(f"template folder {self.folder} is not writable")
+        self.subdivisions = subdivisions
         self.hits = 0
         self.builds = 0
         self._count_lock = threading.Lock()  # warm-up builds on several threads
@@ -93,7 +94,7 @@ class TemplateCache:
     def path(self, mesh: object) -> Path:
         """The file of a ``trimesh.Trimesh``'s (metres) templates (a cache with a folder)."""
         assert self.folder is not None
-        return self.folder / f"{geometry_key(np.asarray(mesh.vertices), np.asarray(mesh.faces))}.npz"
+        return self.folder / f"{geometry_key(np.asarray(mesh.vertices), np.asarray(mesh.faces), self.subdivisions)}.npz"
 
     def get(self, mesh: object, build: Callable[[], ContourTemplates]) -> ContourTemplates:
         """The mesh's templates from the folder, else ``build()`` (written there, with a folder)."""

@@ -10,6 +10,8 @@ import pytest
 import trimesh
 
 from gmflow.v1 import refiner_pb2_grpc as pb_grpc
+from model_export.evaluation.objects import ProceduralObjects
+from model_export.evaluation.templates import BenchmarkTemplates
 from service.client import pose_array
 from service.contour_templates import ContourTemplates
 from service.template_cache import TemplateCache, geometry_key, read_templates, write_templates
@@ -23,6 +25,10 @@ def some_templates(seed: int = 0) -> ContourTemplates:
                             rng.normal(size=(12, 20, 3)).astype(np.float32),
                             rng.normal(size=(12, 20, 3)).astype(np.float32),
                             rng.normal(size=3).astype(np.float32), 0.123)
+
+
+def must_not_build() -> ContourTemplates:
+    raise AssertionError("built although the folder holds this mesh's templates")
 
 
 def test_written_templates_read_back_equal(tmp_path):
@@ -51,15 +57,29 @@ def test_a_second_cache_on_the_folder_reads_instead_of_building(tmp_path):
     built = first.get(mesh, some_templates)
     assert (first.builds, first.hits) == (1, 0)
 
-    def must_not_build() -> ContourTemplates:
-        raise AssertionError("built although the folder holds this mesh's templates")
-
     second = TemplateCache(tmp_path)
     np.testing.assert_array_equal(second.get(mesh, must_not_build).points, built.points)
     assert (second.builds, second.hits) == (0, 1)
     # another mesh is built, not confused with the first
     other = second.get(trimesh.creation.box((0.2, 0.05, 0.02)), lambda: some_templates(1))
     assert not np.array_equal(other.points, built.points) and second.builds == 1
+
+
+def test_the_evaluation_keeps_its_templates_as_the_server_does(tmp_path):
+    """``BenchmarkTemplates`` (the evaluation's) writes the files the server's cache names: a
+    server on the folder reads them, and so does a second evaluation; other view subdivisions
+    are other files."""
+    objects = ProceduralObjects()
+    first = BenchmarkTemplates(objects, str(tmp_path), subdivisions=1)
+    built = first.get(7)
+    first.close()
+    assert len(first.build_seconds) == 1 and (first.disk.builds, first.disk.hits) == (1, 0)
+    np.testing.assert_array_equal(TemplateCache(tmp_path, subdivisions=1).get(objects.mesh(7), must_not_build).points,
+                                  built.points)
+    second = BenchmarkTemplates(objects, str(tmp_path), subdivisions=1)
+    np.testing.assert_array_equal(second.get(7).points, built.points)
+    assert second.build_seconds == [] and second.disk.hits == 1
+    assert not TemplateCache(tmp_path).path(objects.mesh(7)).exists()  # the default subdivisions: another file
 
 
 def test_an_unreadable_file_is_built_again_and_replaced(tmp_path, caplog):
