@@ -17,7 +17,11 @@ source folder's GFLOP, its checkpoint's path and sha256, and a ``quantization`` 
 they were made) and the source's score calibration copied.  That calibration was fitted on the
 float32 model's outputs: an int8 model that ships gets its own (``python -m model_export.calibrate``
 with ``--model`` the int8 folder; ``models/gmflow-small-int8`` has).
-Finally the float32 and int8 graphs are timed at batch 1, runs alternated, and the times printed.
+Finally the float32 and int8 graphs are timed at batch 1, runs alternated, and the times printed;
+``--time-only`` does only that, for an int8 folder made earlier (on another machine, say):
+
+    python -m model_export.quantize --model models/gmflow-small --data data/train-v2 \\
+        --out models/gmflow-small-int8 --time-only --rounds 3
 """
 
 from __future__ import annotations
@@ -163,8 +167,18 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--data", required=True, help="comma-separated training-split shard folders (never a benchmark)")
     parser.add_argument("--samples", type=int, default=96, help="calibration samples, spread over the folders")
     parser.add_argument("--out", type=Path, required=True, help="the int8 model folder")
+    parser.add_argument("--time-only", action="store_true",
+                        help="quantise nothing: time --model's graphs against the existing --out folder's")
+    parser.add_argument("--rounds", type=int, default=1, help="--time-only: timing rounds, each alternating the two folders' runs")
     args = parser.parse_args(argv)
-    result = quantize_folder(args.model, [d.strip() for d in args.data.split(",") if d.strip()], args.samples, args.out)
+    data_dirs = [d.strip() for d in args.data.split(",") if d.strip()]
+    if args.time_only:
+        recorder = record_feeds(args.model, data_dirs, samples=1)
+        feeds = {"encoder": recorder.encoder_feeds[0], "step": recorder.step_feeds[0]}
+        for _ in range(args.rounds):
+            print(json.dumps({"timing_ms": time_graphs(args.model, args.out, feeds)}))
+        return
+    result = quantize_folder(args.model, data_dirs, args.samples, args.out)
     print(json.dumps(result, indent=1))
 
 

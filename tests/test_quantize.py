@@ -13,7 +13,7 @@ import onnx
 import pytest
 
 from model_export.evaluation.shards import load_benchmark
-from model_export.quantize import quantize_folder
+from model_export.quantize import main, quantize_folder
 from model_export.synth import SynthConfig, write_shard
 from service.model import OnnxRefinerModel
 from service.pipeline import RefinementLoop, RefineTarget, prepare_rendered
@@ -92,3 +92,18 @@ def test_the_shipped_int8_folder_serves_with_its_own_score_calibration():
     assert own != float32
     initializers = onnx.load(str(folder / "step.onnx")).graph.initializer
     assert any(t.data_type == onnx.TensorProto.INT8 for t in initializers)
+
+
+def test_time_only_times_both_folders_and_changes_neither(int8_folder, train_set, capsys):
+    """``--time-only``: one JSON line per round with both folders' graph times; the int8 folder is
+    left as it was (nothing quantised again)."""
+    out, _ = int8_folder
+    before = {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in out.iterdir() if p.is_file()}
+    main(["--model", str(model_dir()), "--data", str(train_set), "--out", str(out), "--time-only", "--rounds", "2"])
+    rounds = [json.loads(line) for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
+    assert len(rounds) == 2
+    for r in rounds:
+        for graph in ("encoder", "step"):
+            times = r["timing_ms"][graph]
+            assert set(times) == {model_dir().name, out.name} and all(t > 0 for t in times.values())
+    assert {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in out.iterdir() if p.is_file()} == before
