@@ -169,7 +169,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, required=True, help="the int8 model folder")
     parser.add_argument("--time-only", action="store_true",
                         help="quantise nothing: time --model's graphs against the existing --out folder's")
-    parser.add_argument("--rounds", type=int, default=1, help="--time-only: timing rounds, each alternating the two folders' runs")
+    parser.add_argument("--rounds", type=int, default=1,
+                        help="--time-only: timing rounds, each alternating the two folders' runs")
     args = parser.parse_args(argv)
     data_dirs = [d.strip() for d in args.data.split(",") if d.strip()]
     if args.time_only:
