@@ -181,15 +181,21 @@ class Labels:
 # ----------------------------------------------------------------------------- fitting
 
 
-def fit_logistic(x: np.ndarray, y: np.ndarray,
-                 l2: float = DEFAULT_L2) -> tuple[np.ndarray, np.ndarray, list, np.ndarray, float]:
-    """(mean, scale, knots, weights, bias) of an L2-regularised logistic regression on the
-    standardised features and their hinge terms."""
+def hinge_design(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, list, np.ndarray]:
+    """(mean, scale, knots, basis) of ``x`` (rows, features): the features standardised and their
+    hinge terms at the quartiles, built with the serving side's basis so that fit and serve agree."""
     mean = x.mean(axis=0)
     scale = np.maximum(x.std(axis=0), 1e-6)
     z = (x - mean) / scale
     knots = [sorted({round(float(q), 4) for q in np.quantile(z[:, j], KNOT_QUANTILES)}) for j in range(x.shape[1])]
-    basis = hinge_basis(z, basis_columns(knots))  # the serving side's basis, so fit and serve agree
+    return mean, scale, knots, hinge_basis(z, basis_columns(knots))
+
+
+def fit_logistic(x: np.ndarray, y: np.ndarray,
+                 l2: float = DEFAULT_L2) -> tuple[np.ndarray, np.ndarray, list, np.ndarray, float]:
+    """(mean, scale, knots, weights, bias) of an L2-regularised logistic regression on the
+    standardised features and their hinge terms."""
+    mean, scale, knots, basis = hinge_design(x)
     target = y.astype(np.float64)
 
     def loss(params: np.ndarray) -> tuple[float, np.ndarray]:

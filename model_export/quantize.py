@@ -172,6 +172,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--rounds", type=int, default=1,
                         help="--time-only: timing rounds, each alternating the two folders' runs")
     args = parser.parse_args(argv)
+    if args.rounds != 1 and not args.time_only:
+        parser.error("--rounds: only with --time-only (a quantisation times its graphs once)")
     data_dirs = [d.strip() for d in args.data.split(",") if d.strip()]
     if args.time_only:
         recorder = record_feeds(args.model, data_dirs, samples=1)

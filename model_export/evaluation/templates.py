@@ -23,7 +23,6 @@ class BenchmarkTemplates:
         self.objects = objects  # ProceduralObjects | GeneratedObjects | CatalogObjects: .mesh(object_id)
         self.disk = TemplateCache(folder or None, subdivisions)
         self.max_objects = max_objects
-        self.subdivisions = subdivisions
         self.build_seconds: list[float] = []
         self._cache: OrderedDict[int, ContourTemplates] = OrderedDict()
         self._renderer: Renderer | None = None
@@ -44,7 +43,7 @@ class BenchmarkTemplates:
             self._renderer = Renderer(TEMPLATE_RENDER_PX, TEMPLATE_RENDER_PX)
         started = time.perf_counter()
         templates = mesh_templates(mesh, renderer_depth(self._renderer, ("templates", object_id), mesh),
-                                   self.subdivisions)
+                                   self.disk.subdivisions)
         self.build_seconds.append(time.perf_counter() - started)
         return templates
 

@@ -28,10 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from model_export.calibrate import (KNOT_QUANTILES, Labels, _head, fit_logistic, load_table, merge,
-                                    with_derived_features)
+from model_export.calibrate import Labels, _head, fit_logistic, hinge_design, load_table, merge, with_derived_features
 from model_export.evaluation.report import auroc
-from service.calibration import basis_columns, hinge_basis
 from service.score_features import POSE_FEATURES
 
 FIT_TABLES = ("fit-v2", "fit-v2-occ", "fit-decoys", "fit-noise-decoys")  # the shipped calibration's (docs/api.md)
@@ -44,15 +42,12 @@ def relative_error(table: dict[str, np.ndarray]) -> np.ndarray:
         return np.nan_to_num(table["add_refined"] / table["diameter"], nan=1.0, posinf=1.0)
 
 
-def hinge_design(x: np.ndarray, x_check: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The shipped head's basis (standardised features and their quartile hinges, fitted on ``x``)
-    of both tables, a constant column appended."""
-    mean, scale = x.mean(axis=0), np.maximum(x.std(axis=0), 1e-6)
-    z, z_check = (x - mean) / scale, (x_check - mean) / scale
-    knots = [sorted({round(float(q), 4) for q in np.quantile(z[:, j], KNOT_QUANTILES)}) for j in range(z.shape[1])]
-    columns = basis_columns(knots)
-    return (np.c_[hinge_basis(z, columns), np.ones(len(z))],
-            np.c_[hinge_basis(z_check, columns), np.ones(len(z_check))])
+def design_matrices(features: tuple[str, ...], x: np.ndarray, x_check: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The shipped head's basis (``model_export.calibrate.hinge_design``, fitted on ``x``) of both
+    tables, a constant column appended."""
+    mean, scale, knots, basis = hinge_design(x)
+    check_basis = _head(features, mean, scale, knots, np.zeros(basis.shape[1]), 0.0).basis(x_check)
+    return np.c_[basis, np.ones(len(basis))], np.c_[check_basis, np.ones(len(check_basis))]
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -75,7 +70,7 @@ def main(argv: list[str] | None = None) -> None:
     for l2 in (0.3, 1.0, 3.0, 10.0, 30.0):
         p = _head(features, *fit_logistic(x, y, l2)).logistic(x_check)
         print(f"  {f'additive logistic, l2 {l2}':48s}{auroc(p, y_check):.4f}")
-    design, design_check = hinge_design(x, x_check)
+    design, design_check = design_matrices(features, x, x_check)
     for clip in (0.3, 0.5, 1.0):
         target = np.log(np.clip(error, 0.005, clip))
         for ridge in (1.0, 10.0, 100.0):
