@@ -689,24 +689,7 @@ def _v1_blob_geometry(seed: int, max_faces: int = 6000) -> tuple[np.ndarray, np.
     """Vertices and faces of ``shapes.make_shape(seed)`` up to its final scale: the same draws
     and steps up to its deformation, without the texture and the two diameter evaluations that
     make up most of its cost (a test checks that the two stay the same)."""
-    rng = np.random.default_rng([seed, 7919])
-    parts = []
-    for i in range(int(rng.choice([1, 1, 2, 3, 4]))):
-        part = shapes._primitive(rng)
-        if i > 0:
-            part.apply_transform(shapes._random_rotation(rng))
-            part.apply_translation(rng.uniform(-0.35, 0.35, size=3))
-        parts.append(part)
-    mesh = trimesh.util.concatenate(parts)
-    mesh.apply_transform(shapes._random_rotation(rng))
-    mesh.apply_scale(rng.uniform(0.6, 1.4, size=3))
-    extent = float(np.ptp(mesh.vertices, axis=0).max())
-    vertices, faces = trimesh.remesh.subdivide_to_size(mesh.vertices, mesh.faces, max_edge=extent / 14, max_iter=6)
-    if len(faces) > max_faces:
-        vertices, faces = mesh.vertices, mesh.faces
-        while len(faces) * 4 <= max_faces:
-            vertices, faces = trimesh.remesh.subdivide(vertices, faces)
-    return shapes._deform(np.asarray(vertices, dtype=np.float64), rng), np.asarray(faces, dtype=np.int64)
+    return shapes.blob_geometry(np.random.default_rng([seed, 7919]), max_faces)
 
 
 def _blob_family(rng: np.random.Generator, seed: int) -> _Geometry:

@@ -109,6 +109,20 @@ def _texture(points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 def make_shape(seed: int, diameter_range: tuple[float, float] = (0.06, 0.28), max_faces: int = 6000) -> trimesh.Trimesh:
     """Textured (vertex-coloured) mesh for ``seed``, centred at its bbox centre, in metres."""
     rng = np.random.default_rng([seed, 7919])
+    vertices, faces = blob_geometry(rng, max_faces)
+    mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
+    mesh.apply_translation(-mesh.bounds.mean(axis=0))
+    diameter = mesh_diameter(mesh.vertices)
+    mesh.apply_scale(rng.uniform(*diameter_range) / diameter)
+    colours = _texture(mesh.vertices / (mesh_diameter(mesh.vertices) + 1e-9), rng)
+    mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=(colours * 255).astype(np.uint8))
+    return mesh
+
+
+def blob_geometry(rng: np.random.Generator, max_faces: int = 6000) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices and faces of a v1 blob before its centring and final scale: a union of 1-4
+    primitives, rotated, stretched, subdivided and deformed, drawn from ``rng`` (generator v2's
+    blob family draws the same shapes from the same seeds)."""
     parts = []
     for i in range(int(rng.choice([1, 1, 2, 3, 4]))):
         part = _primitive(rng)
@@ -126,14 +140,7 @@ def make_shape(seed: int, diameter_range: tuple[float, float] = (0.06, 0.28), ma
         vertices, faces = mesh.vertices, mesh.faces
         while len(faces) * 4 <= max_faces:
             vertices, faces = trimesh.remesh.subdivide(vertices, faces)
-    vertices = _deform(np.asarray(vertices), rng)
-    mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
-    mesh.apply_translation(-mesh.bounds.mean(axis=0))
-    diameter = mesh_diameter(mesh.vertices)
-    mesh.apply_scale(rng.uniform(*diameter_range) / diameter)
-    colours = _texture(mesh.vertices / (mesh_diameter(mesh.vertices) + 1e-9), rng)
-    mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=(colours * 255).astype(np.uint8))
-    return mesh
+    return _deform(np.asarray(vertices, dtype=np.float64), rng), np.asarray(faces, dtype=np.int64)
 
 
 def mesh_diameter(vertices: np.ndarray) -> float:
