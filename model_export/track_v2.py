@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 import tempfile
 import time
@@ -178,6 +179,7 @@ def run(model: str, num_sequences: int, frames: int, seed: int, workdir: Path, i
         proc.wait(timeout=60)
     report = summarize(sequences, errors)
     report.update({"model": model, "seed": seed, "iterations": iterations or "server default",
+                   "serve_args": list(extra_server_args or []),
                    "render_s": round(render_s, 1), "per_sequence_error_d": [e.round(4).tolist() for e in errors],
                    "families": [s.obj.family for s in sequences],
                    "appearance": [s.obj.appearance.cls for s in sequences]})
@@ -193,7 +195,9 @@ def markdown(report: dict, command: str) -> str:
             ("median error", f"{report['median_error_d']} d")]
     lines = [f"# TrackPose on v2 sequences: {report['model']}", "",
              f"{report['sequences']} sequences of {report['frames'] // max(report['sequences'], 1)} frames "
-             f"(seed {report['seed']}), iterations per frame: {report['iterations']}. Command: `{command}`", "",
+             f"(seed {report['seed']}), iterations per frame: {report['iterations']}"
+             f"{', server flags: ' + ' '.join(report['serve_args']) if report.get('serve_args') else ''}. "
+             f"Command: `{command}`", "",
              "| | |", "|---|---|"] + [f"| {k} | {v} |" for k, v in rows]
     lines += ["", "Objects: " + ", ".join(f"{f} ({a})" for f, a in zip(report["families"], report["appearance"])),
               "First frame beyond 0.3 d per sequence: " + ", ".join(str(x) for x in report["first_lost_frame"])]
@@ -207,11 +211,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--frames", type=int, default=24, help="frames per sequence (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=2027, help="default: %(default)s")
     parser.add_argument("--iterations", type=int, default=0, help="per frame; 0 = the server's TrackPose default")
+    parser.add_argument("--serve-args", default="", help="extra `gmflow serve` flags of the server the streams run on, "
+                        "one string (e.g. '--never-worse true --track-lost-score 0.3'); default: none")
     parser.add_argument("--out", type=Path, required=True, help="report folder (report.md, report.json)")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as workdir:  # the exported meshes are rebuilt from the seed
-        report = run(args.model, args.sequences, args.frames, args.seed, Path(workdir), args.iterations)
+        report = run(args.model, args.sequences, args.frames, args.seed, Path(workdir), args.iterations,
+                     shlex.split(args.serve_args))
     command = "python -m model_export.track_v2 " + " ".join(argv if argv is not None else sys.argv[1:])
     (args.out / "report.json").write_text(json.dumps(report, indent=1))
     (args.out / "report.md").write_text(markdown(report, command))

@@ -16,7 +16,7 @@ from model_export.synth import SHARD_KEYS, write_shard
 from model_export.synth_v2 import (BENCHMARK_OBJECT_SEED_OFFSET, V2_KEYS, V2Config, V2SampleGenerator, apply_sensor,
                                    kelvin_to_rgb, make_generated_object, synth_v2_config)
 from model_export.textures import APPEARANCE_CLASSES, HELD_OUT_TEXTURE_FAMILIES
-from model_export.track_v2 import export_objects, make_sequence, perturbed_start
+from model_export.track_v2 import export_objects, make_sequence, markdown, perturbed_start, summarize
 from service.catalog import ObjectCatalog
 from service.rendering import FIXED_LIGHTING, Renderer, SceneItem
 
@@ -200,3 +200,15 @@ def test_tracking_sequences_are_deterministic_and_their_objects_load_as_a_bop_fo
     model = ObjectCatalog(tmp_path).get(a.object_id)
     assert abs(model.info.diameter - a.obj.diameter) < 1e-6
     assert abs(float(np.ptp(model.mesh.vertices, axis=0).max()) - float(np.ptp(a.obj.mesh.vertices, axis=0).max())) < 1e-4
+
+
+def test_a_tracking_report_counts_lost_tracks_and_names_the_server_flags_it_ran_with():
+    sequences = [make_sequence(i, 5, frames=4) for i in range(2)]
+    errors = [np.array([0.05, 0.08, 0.2, 0.09]), np.array([0.4, 0.05, 0.05, 0.05])]
+    report = summarize(sequences, errors)
+    assert report["tracks_lost"] == 1 and report["first_lost_frame"] == [None, 0]
+    assert report["within_0.1d_pct"] == 75.0
+    report.update({"model": "m", "seed": 5, "iterations": 4, "families": ["a", "b"], "appearance": ["x", "y"]})
+    assert "server flags" not in markdown(report, "cmd")
+    report["serve_args"] = ["--never-worse", "true"]
+    assert "server flags: --never-worse true." in markdown(report, "cmd")
