@@ -219,7 +219,7 @@ def main(argv: list[str] | None = None) -> None:
     with tempfile.TemporaryDirectory() as workdir:  # the exported meshes are rebuilt from the seed
         report = run(args.model, args.sequences, args.frames, args.seed, Path(workdir), args.iterations,
                      shlex.split(args.serve_args))
-    command = "python -m model_export.track_v2 " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = "python -m model_export.track_v2 " + shlex.join(argv if argv is not None else sys.argv[1:])
     (args.out / "report.json").write_text(json.dumps(report, indent=1))
     (args.out / "report.md").write_text(markdown(report, command))
     print(markdown(report, command))
