@@ -69,8 +69,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--checkpoint", type=Path, default=None, help="default: <run>/last.pt")
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--iterations", type=int, default=4, help="default iterations recorded in the manifest")
-    parser.add_argument("--pose-readout", choices=READOUTS, default="flow_pnp_visible_aligned",
-                        help="recorded in the manifest (service.readout); the default is every shipped model's")
+    parser.add_argument("--pose-readout", choices=READOUTS, default="flow_pnp_visible_aligned_contour",
+                        help="recorded in the manifest (service.readout); the default is the shipped model's "
+                             "(since 2026-12-24), so that a candidate is evaluated as it would ship")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     shipped = args.out / "checkpoint.pt"
