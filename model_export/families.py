@@ -689,7 +689,7 @@ def _v1_blob_geometry(seed: int, max_faces: int = 6000) -> tuple[np.ndarray, np.
     """Vertices and faces of ``shapes.make_shape(seed)`` up to its final scale: the same draws
     and steps up to its deformation, without the texture and the two diameter evaluations that
     make up most of its cost (a test checks that the two stay the same)."""
-    return shapes.blob_geometry(np.random.default_rng([seed, 7919]), max_faces)
+    return shapes.blob_geometry(shapes.shape_rng(seed), max_faces)
 
 
 def _blob_family(rng: np.random.Generator, seed: int) -> _Geometry:

@@ -106,9 +106,14 @@ def _texture(points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return np.clip(base + contrast * field, 0.0, 1.0)
 
 
+def shape_rng(seed: int) -> np.random.Generator:
+    """The draws of v1 shape ``seed``: its geometry (:func:`blob_geometry`), then its scale and texture."""
+    return np.random.default_rng([seed, 7919])
+
+
 def make_shape(seed: int, diameter_range: tuple[float, float] = (0.06, 0.28), max_faces: int = 6000) -> trimesh.Trimesh:
     """Textured (vertex-coloured) mesh for ``seed``, centred at its bbox centre, in metres."""
-    rng = np.random.default_rng([seed, 7919])
+    rng = shape_rng(seed)
     vertices, faces = blob_geometry(rng, max_faces)
     mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
     mesh.apply_translation(-mesh.bounds.mean(axis=0))

@@ -196,7 +196,7 @@ def markdown(report: dict, command: str) -> str:
     lines = [f"# TrackPose on v2 sequences: {report['model']}", "",
              f"{report['sequences']} sequences of {report['frames'] // max(report['sequences'], 1)} frames "
              f"(seed {report['seed']}), iterations per frame: {report['iterations']}"
-             f"{', server flags: ' + ' '.join(report['serve_args']) if report.get('serve_args') else ''}. "
+             f"{', server flags: ' + shlex.join(report['serve_args']) if report.get('serve_args') else ''}. "
              f"Command: `{command}`", "",
              "| | |", "|---|---|"] + [f"| {k} | {v} |" for k, v in rows]
     lines += ["", "Objects: " + ", ".join(f"{f} ({a})" for f, a in zip(report["families"], report["appearance"])),
