@@ -326,12 +326,16 @@ def main(argv: list[str] | None = None) -> None:
                         help="default: " + ", ".join(f"{seed} for {name}" for name, (_, seed, _) in SPLITS.items()))
     parser.add_argument("--crop-size", type=int, default=128,
                         help="crop side in pixels; must match the model's input size (default: 128)")
+    parser.add_argument("--full-image", action="store_true",
+                        help="also keep each sample's camera image and scene depth (the benchmarks always do), so "
+                             "that render-and-refine passes can be evaluated on held-out training-split samples")
     args = parser.parse_args(argv)
     build, default_seed, full = SPLITS[args.split]
     cfg = replace(build(), crop_size=args.crop_size)
     seed = default_seed if args.seed is None else args.seed
     t0 = time.time()
-    generate_shards(args.out, cfg, seed, args.num_samples, args.shard_size, args.workers, full_image=full)
+    generate_shards(args.out, cfg, seed, args.num_samples, args.shard_size, args.workers,
+                    full_image=full or args.full_image)
     print(f"wrote {args.num_samples} samples to {args.out} in {time.time() - t0:.0f} s")
 
 

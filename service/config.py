@@ -72,6 +72,14 @@ class ServerConfig:
     default_passes: int = setting(1, help="render-and-refine passes when a request leaves passes 0",
                                   minimum=1, server_info="default_passes")
     max_passes: int = setting(4, help="most passes a request may ask for", minimum=1, server_info="max_passes")
+    # A later pass can wander off a pose an earlier one had right; the score says which to keep
+    # (chosen on held-out training-split samples, docs/accuracy.md#passes).
+    pass_answer: str = setting("best_score", help="which of a request's passes answers: best_score (the "
+                                                  "best-scored pass) or last", choices=("best_score", "last"),
+                               server_info="pass_answer")
+    pass_stop_score: float = setting(0.9, help="an object whose pass scores at least this takes no further pass; "
+                                               "0 = every pass asked for runs", minimum=0.0, maximum=1.0,
+                                     server_info="pass_stop_score")
     default_polish_iterations: int = setting(
         0, help="classical polish iterations (DIS flow + PnP at 256 px) when a request leaves polish_iterations "
                 "unset; 0 = off", minimum=0, server_info="default_polish_iterations")

@@ -5,7 +5,8 @@
     pose_to_flow(P_k) in numpy -> refined pose (camera frame), trace, timings, score.
 
 That is one pass, the paper's method.  A request may ask for more passes: each re-crops and
-re-renders at the previous pass's refined pose and runs the loop again from there.  After the
+re-renders at the previous pass's refined pose and runs the loop again from there; the
+:class:`PassPolicy` says which objects take another pass and which pass answers.  After the
 last pass a request may also ask for the classical polish (:mod:`service.classical`: DIS flow
 and PnP at full resolution, an update kept only when the render matches the image better).
 
@@ -64,6 +65,40 @@ class RefineOptions:
     passes: int = 1
     polish_iterations: int = 0
     return_trace: bool = False
+
+
+PASS_ANSWERS = ("last", "best_score")
+
+
+@dataclass(frozen=True)
+class PassPolicy:
+    """How a request's passes after the first are spent and which pass answers.
+
+    A later pass can wander off a pose the previous one had right (an occluder or an unfamiliar
+    texture pulls the flow), so by default the best-scored pass answers, and an object whose
+    pass already scores ``stop_score`` or more takes no further pass.  Chosen on held-out
+    training-split samples (docs/accuracy.md#passes)."""
+
+    answer: str = "best_score"  # "last": the last pass's pose; "best_score": the best-scored pass's
+    stop_score: float = 0.9  # an object whose last pass scored at least this takes no more; 0 = off
+
+    def __post_init__(self) -> None:
+        if self.answer not in PASS_ANSWERS:
+            raise ValueError(f"pass answer {self.answer!r} is not one of {', '.join(PASS_ANSWERS)}")
+
+    def goes_on(self, latest: "RefinementResult") -> bool:
+        """Whether the object of ``latest`` (its last pass's result) takes another pass."""
+        if latest.initial_kept:
+            return False  # the guard kept the start pose: a pass from there would repeat this one
+        return not (self.stop_score > 0 and latest.score >= self.stop_score)
+
+    def answer_after(self, answer: "RefinementResult", latest: "RefinementResult") -> "RefinementResult":
+        """The object's answer once ``latest`` (the newest pass's result) is in, where ``answer``
+        was the answer before it; the trace and the pass count are ``latest``'s either way.  A
+        tie goes to the later pass, which started nearer (scores saturate at 1)."""
+        if self.answer == "last" or latest.score >= answer.score:
+            return latest
+        return replace(answer, trace=latest.trace, passes=latest.passes)
 
 
 @dataclass
@@ -251,8 +286,9 @@ class RefinementPipeline:
                  polish_renderers: RendererPool | None = None, polish: ClassicalConfig | None = None,
                  pose_readout: str | None = None, batching: BatchingConfig | None = None,
                  observe_batch: Callable[[int, int], None] = lambda objects, calls: None,
-                 template_cache: TemplateCache | None = None) -> None:
+                 template_cache: TemplateCache | None = None, passes: PassPolicy | None = None) -> None:
         self.model = model
+        self.pass_policy = passes or PassPolicy()
         self.loop = RefinementLoop(model, pose_readout)
         # concurrent calls' loops merged into one batch (service.batching); None = each runs its own
         self.batcher = (DynamicBatcher(self.loop.iterate, batching.max_objects, batching.max_delay_s, observe_batch)
@@ -332,9 +368,11 @@ class RefinementPipeline:
 
         ``check`` is called between stages and steps and raises (deadline passed, client
         gone) to stop the work.  More than one pass renders again at each pass's refined pose
-        and refines from there (the trace runs on across passes).  Why it helps: a single
-        render can only be compared at the initial pose's scale, and depth (the object's scale
-        in the crop) is where single-pass refinements fail.  Polish iterations run
+        and refines from there (the trace runs on across passes), for the objects the
+        :class:`PassPolicy` sends on; each pass starts at the previous one's pose, and the policy
+        picks the pass that answers (so ``pose`` need not be the trace's last).  Why it helps: a
+        single render can only be compared at the initial pose's scale, and depth (the object's
+        scale in the crop) is where single-pass refinements fail.  Polish iterations run
         :meth:`polish` after the last pass.  ``field_prefixes`` name each target's request
         field in errors.  Returns results in the order of ``targets``, the stage times and the
         number of iterations run per pass.
@@ -344,13 +382,15 @@ class RefinementPipeline:
         trace = options.return_trace
         prepared = [self.prepare(image, K, t, times, p) for t, p in zip(targets, prefixes)]
         results, times, n = self.iterate(prepared, options.iterations, trace, check, times)
+        answers = results
         for _ in range(1, options.passes):
             results, more = self.another_pass(image, K, results, options.iterations, trace, check, times)
             if not more:
                 break
+            answers = [self.pass_policy.answer_after(a, r) for a, r in zip(answers, results)]
         if options.polish_iterations:
-            results = self.polish(image, K, results, options.polish_iterations, trace, check, times)
-        return results, times, n
+            answers = self.polish(image, K, answers, options.polish_iterations, trace, check, times)
+        return answers, times, n
 
     def polish(
         self,
@@ -400,15 +440,16 @@ class RefinementPipeline:
         check: Callable[[], None] = lambda: None,
         times: StageTimes | None = None,
     ) -> tuple[list[RefinementResult], int]:
-        """One more render-and-refine pass from each result's pose: crop and render there, run the
-        loop, append to the trace.  An object whose refined pose no longer projects into the
-        image (or hides it) keeps its result.  Returns the results and how many took the pass."""
+        """One more render-and-refine pass from each result's pose that the pass policy sends on:
+        crop and render there, run the loop, append to the trace.  An object whose refined pose
+        no longer projects into the image (or hides it) keeps its result.  Returns each object's
+        newest result (not the policy's answer) and how many took the pass."""
         times = times or StageTimes()
         check()
         again: list[tuple[int, PreparedObject]] = []
         for i, r in enumerate(results):
-            if r.initial_kept:
-                continue  # the guard kept the start pose: a pass from there would repeat this one
+            if not self.pass_policy.goes_on(r):
+                continue
             try:
                 again.append((i, self.prepare(image, K, RefineTarget(r.object_id, r.pose, r.never_worse), times)))
             except InvalidArgument:

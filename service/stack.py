@@ -14,7 +14,7 @@ from service.batching import BatchingConfig
 from service.catalog import ObjectCatalog
 from service.config import ServerConfig
 from service.model import OnnxRefinerModel
-from service.pipeline import RefinementPipeline
+from service.pipeline import PassPolicy, RefinementPipeline
 from service.rendering import RendererPool
 from service.template_cache import TemplateCache
 
@@ -42,7 +42,8 @@ class RefinementStack:
                                       pose_readout=cfg.pose_readout or None,
                                       batching=BatchingConfig(cfg.max_batch, cfg.max_batch_delay_ms / 1e3),
                                       observe_batch=observe_batch,
-                                      template_cache=template_cache)
+                                      template_cache=template_cache,
+                                      passes=PassPolicy(cfg.pass_answer, cfg.pass_stop_score))
         return cls(model, catalog, pipeline)
 
     @property

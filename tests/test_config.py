@@ -87,6 +87,13 @@ def test_a_polish_default_above_the_maximum_is_refused_at_startup(default_polish
         create_server(cfg)
 
 
+@pytest.mark.parametrize("field, value, flag", [("pass_answer", "first", "--pass-answer"),
+                                               ("pass_stop_score", 1.5, "--pass-stop-score")])
+def test_a_pass_policy_out_of_its_range_is_refused_at_startup(field, value, flag):
+    with pytest.raises(ValueError, match=flag):
+        create_server(ServerConfig(port=0, metrics_port=-1, **{field: value}))
+
+
 def test_an_unknown_pose_readout_is_refused_at_startup():
     with pytest.raises(ValueError, match="--pose-readout: pose readout 'ouija'"):
         create_server(ServerConfig(port=0, metrics_port=-1, pose_readout="ouija"))
@@ -94,7 +101,8 @@ def test_an_unknown_pose_readout_is_refused_at_startup():
 
 def test_gmflow_serve_applies_the_same_precedence(shipped_model_dir):
     """The real server: an environment value is used, and a flag beats the environment."""
-    env = {"GMFLOW_MAX_ITERATIONS": "7", "GMFLOW_MAX_OBJECTS_PER_REQUEST": "5", "GMFLOW_MAX_BATCH": "3"}
+    env = {"GMFLOW_MAX_ITERATIONS": "7", "GMFLOW_MAX_OBJECTS_PER_REQUEST": "5", "GMFLOW_MAX_BATCH": "3",
+           "GMFLOW_PASS_ANSWER": "last"}
     with ServerProcess("--max-iterations", "9", model=shipped_model_dir, workers=1, env=env) as proc:
         with proc.channel() as channel:
             info = pb_grpc.PoseRefinerStub(channel).GetServerInfo(pb.GetServerInfoRequest(), timeout=10)
@@ -102,3 +110,4 @@ def test_gmflow_serve_applies_the_same_precedence(shipped_model_dir):
     assert info.max_objects_per_request == 5
     assert (info.workers, info.queue_size) == (1, ServerConfig().queue_size)  # what admission runs with
     assert (info.max_batch, info.max_batch_delay_ms) == (3, pytest.approx(ServerConfig().max_batch_delay_ms))
+    assert (info.pass_answer, info.pass_stop_score) == ("last", pytest.approx(ServerConfig().pass_stop_score))

@@ -10,7 +10,7 @@ import pytest
 from service import geometry as geo
 from service.errors import DeadlineExceeded
 from service.model import OnnxRefinerModel
-from service.pipeline import RefinementPipeline, RefinementResult, RefineOptions, RefineTarget, StageTimes
+from service.pipeline import PassPolicy, RefinementPipeline, RefinementResult, RefineOptions, RefineTarget, StageTimes
 from service.rendering import RendererPool
 from tests.support import make_scenes, pose_error
 
@@ -19,7 +19,8 @@ from tests.support import make_scenes, pose_error
 def pipeline(shipped_model_dir, demo_catalog):
     model = OnnxRefinerModel(str(shipped_model_dir), intra_op_threads=2)
     renderers = RendererPool(model.spec.input_size, model.spec.input_size)
-    pipe = RefinementPipeline(model, demo_catalog, renderers)
+    # every pass asked for runs (the default policy stops an object that already scores high)
+    pipe = RefinementPipeline(model, demo_catalog, renderers, passes=PassPolicy(answer="last", stop_score=0.0))
     yield pipe
     renderers.close()
     pipe.polish_renderers.close()

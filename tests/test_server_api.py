@@ -168,35 +168,46 @@ def test_zero_iterations_uses_the_server_default(stub, scenes):
 
 
 def test_more_passes_render_again_and_continue_the_trace(stub, scenes, demo_catalog):
-    """passes = 3: three render-and-refine passes of N steps each, the trace running on across
-    them; pass 1 of it is the single-pass answer.  On these scenes the extra passes must help
-    on the whole (synth-v1: README); the per-scene ADD is printed for the record."""
-    one_pass, three_pass = [], []
+    """passes = 3: up to three render-and-refine passes of N steps each, the trace running on
+    across them; pass 1 of it is the single-pass answer, an object whose pass scores
+    ServerInfo.pass_stop_score stops there, and the best-scored pass answers.  On these scenes
+    the extra passes must help on the whole (synth-v1: README); the per-scene ADD is printed
+    for the record."""
+    info = stub.GetServerInfo(pb.GetServerInfoRequest(), timeout=TIMEOUT_S)
+    assert (info.pass_answer, info.pass_stop_score) == ("best_score", pytest.approx(0.9))
+    one_pass, three_pass, passes_run = [], [], []
     for i, scene in enumerate(scenes[:8]):
         single = stub.RefinePose(refine_request(scene, iterations=4), timeout=TIMEOUT_S)
         resp = stub.RefinePose(refine_request(scene, iterations=4, passes=3, return_trace=True), timeout=TIMEOUT_S)
-        assert single.passes_run == 1 and resp.passes_run == 3 and resp.iterations_run == 4
-        assert len(resp.trace) == 12
+        assert single.passes_run == 1 and 1 <= resp.passes_run <= 3 and resp.iterations_run == 4
+        assert len(resp.trace) == 4 * resp.passes_run
         np.testing.assert_allclose(pose_array(resp.trace[3]), pose_array(single.pose), atol=1e-6)
-        np.testing.assert_array_equal(pose_array(resp.trace[-1]), pose_array(resp.pose))
-        assert resp.timings.render_ms > single.timings.render_ms  # rendered again
+        pass_ends = [pose_array(resp.trace[4 * k + 3]) for k in range(resp.passes_run)]
+        assert any(np.allclose(end, pose_array(resp.pose), atol=1e-9) for end in pass_ends)  # one pass answers
+        if resp.passes_run == 1:
+            assert single.score >= info.pass_stop_score - 1e-6  # it stopped because it already scored high
+        else:
+            assert resp.timings.render_ms > single.timings.render_ms  # rendered again
+            assert resp.score >= single.score - 1e-6  # the best-scored pass answers, pass 1 included
         object_id, gt = scene.object_ids[0], scene.poses_gt[0]
         one_pass.append(pose_error(demo_catalog, object_id, pose_array(single.pose), gt))
         three_pass.append(pose_error(demo_catalog, object_id, pose_array(resp.pose), gt))
+        passes_run.append(resp.passes_run)
     print(f"\nADD(-S) mm, 1 pass {np.round(1e3 * np.array(one_pass), 1)}, "
-          f"3 passes {np.round(1e3 * np.array(three_pass), 1)}")
+          f"3 passes {np.round(1e3 * np.array(three_pass), 1)}, passes run {passes_run}")
+    assert max(passes_run) > 1
     assert np.median(three_pass) < np.median(one_pass)
 
     many = stub.RefinePoses(pb.RefinePosesRequest(image=image_message(scenes[0].image), camera=camera_message(scenes[0].K),
                                                   objects=[pb.ObjectPose(object_id=scenes[0].object_ids[0],
                                                                          initial_pose=pose_message(scenes[0].poses_init[0]))],
                                                   passes=2), timeout=TIMEOUT_S)
-    assert [r.passes_run for r in many.results] == [2]
+    assert [r.passes_run for r in many.results] == [passes_run[0] if passes_run[0] < 2 else 2]
 
 
 def test_polish_iterations_run_the_classical_polish_after_the_last_pass(stub, scenes, demo_catalog):
-    """polish_iterations = 2 after three passes: the trace gets the polish's poses after the
-    passes' 12, its time is reported, and an unset field means the server default (off).  On
+    """polish_iterations = 2 after (up to) three passes: the trace gets the polish's poses after
+    the passes' steps, the polish starts at the passes' answer, its time is reported, and an unset field means the server default (off).  On
     these well-visible scenes the polish must not make the median error worse (synth-v1's
     measured gain: README, "Polish"); the per-scene ADD is printed for the record."""
     passes, polished = [], []
@@ -207,8 +218,8 @@ def test_polish_iterations_run_the_classical_polish_after_the_last_pass(stub, sc
         np.testing.assert_array_equal(pose_array(off.pose), pose_array(plain.pose))
         resp = stub.RefinePose(refine_request(scene, iterations=4, passes=3, polish_iterations=2, return_trace=True),
                                timeout=TIMEOUT_S)
-        assert len(resp.trace) == 12 + 2 and 0 <= resp.polish_updates <= 2
-        np.testing.assert_allclose(pose_array(resp.trace[11]), pose_array(plain.pose), atol=1e-6)
+        assert resp.passes_run == plain.passes_run and 0 <= resp.polish_updates <= 2
+        assert len(resp.trace) == 4 * resp.passes_run + 2  # the passes' steps, then the polish's
         np.testing.assert_array_equal(pose_array(resp.trace[-1]), pose_array(resp.pose))
         assert resp.timings.polish_ms > 0
         if resp.polish_updates == 0:

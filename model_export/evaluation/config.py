@@ -28,6 +28,10 @@ class EvalConfig:
     meshes: str = setting("", help="BOP sets: the dataset's models folder (VSD, exact symmetries); synth sets need none")
     passes: int = setting(1, help="render-and-refine passes of --default-iterations steps (gmflow/onnx; needs full "
                                   "images)", minimum=1)
+    pass_answer: str = setting("best_score", help="which pass answers after more than one (the service's "
+                                                  "--pass-answer)", choices=("best_score", "last"))
+    pass_stop_score: float = setting(0.9, help="an object whose pass scores at least this takes no further pass "
+                                               "(the service's --pass-stop-score; 0 = off)", minimum=0.0, maximum=1.0)
     polish: int = setting(0, help="classical polish iterations after the last pass (gmflow/onnx; needs full images)",
                           minimum=0)
     pose_readout: str = setting("", help="which pose each step reports (gmflow/onnx); empty = the model manifest's",

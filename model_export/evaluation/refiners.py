@@ -16,7 +16,8 @@ from model_export.evaluation.shards import ShardArrays
 from model_export.evaluation.templates import BenchmarkTemplates
 from service.calibration import CONSISTENCY_KIND
 from service.model import OnnxRefinerModel
-from service.pipeline import RefinementLoop, RefinementPipeline, RefineTarget, object_score, prepare_rendered
+from service.pipeline import (PassPolicy, RefinementLoop, RefinementPipeline, RefineTarget, object_score,
+                              prepare_rendered)
 from service.rendering import RendererPool
 
 
@@ -96,7 +97,8 @@ class OnnxGMFlowPasses(OnnxGMFlow):
 
     def __init__(self, model_dir: str, threads: int, steps: int,
                  objects: "ProceduralObjects | GeneratedObjects | CatalogObjects", polish: int = 0,
-                 pose_readout: str = "", never_worse: bool = False, templates_folder: str = "") -> None:
+                 pose_readout: str = "", never_worse: bool = False, templates_folder: str = "",
+                 passes: PassPolicy | None = None) -> None:
         super().__init__(model_dir, threads, pose_readout, steps, never_worse, objects, templates_folder)
         self.steps = steps
         self.polish_iterations = polish
@@ -104,7 +106,7 @@ class OnnxGMFlowPasses(OnnxGMFlow):
         self.catalog = BenchmarkObjects(objects)
         size = self.model.spec.input_size
         self.pipeline = RefinementPipeline(self.model, self.catalog, RendererPool(size, size),
-                                           pose_readout=pose_readout or None)
+                                           pose_readout=pose_readout or None, passes=passes)
         self.images = ShardArrays("--passes")
 
     def attach(self, data: dict[str, np.ndarray]) -> None:
@@ -117,19 +119,22 @@ class OnnxGMFlowPasses(OnnxGMFlow):
     def refine(self, batch: dict[str, np.ndarray], iterations: int) -> tuple[list[np.ndarray], np.ndarray]:
         """``iterations`` = the columns after the initial pose: the passes, then the polish."""
         passes = iterations - (1 if self.polish_iterations else 0)
-        results, _, _ = self.pipeline.iterate(self.prepared(batch), self.steps)
-        per_pass = [np.stack([r.pose for r in results])]
+        latest, _, _ = self.pipeline.iterate(self.prepared(batch), self.steps)
+        answers = list(latest)  # what the service would return after each pass (its pass policy's answer)
+        per_pass = [np.stack([r.pose for r in answers])]
+        policy = self.pipeline.pass_policy
         for _ in range(1, passes):
             for j, index in enumerate(batch["index"]):
-                results[j] = self.pipeline.another_pass(self.images[int(index)], batch["K"][j].astype(np.float64),
-                                                        [results[j]], self.steps)[0][0]
-            per_pass.append(np.stack([r.pose for r in results]))
+                latest[j] = self.pipeline.another_pass(self.images[int(index)], batch["K"][j].astype(np.float64),
+                                                       [latest[j]], self.steps)[0][0]
+                answers[j] = policy.answer_after(answers[j], latest[j])
+            per_pass.append(np.stack([r.pose for r in answers]))
         if self.polish_iterations:
             for j, index in enumerate(batch["index"]):
-                results[j] = self.pipeline.polish(self.images[int(index)], batch["K"][j].astype(np.float64),
-                                                  [results[j]], self.polish_iterations)[0]
-            per_pass.append(np.stack([r.pose for r in results]))
-        return per_pass, np.array([r.score for r in results])
+                answers[j] = self.pipeline.polish(self.images[int(index)], batch["K"][j].astype(np.float64),
+                                                  [answers[j]], self.polish_iterations)[0]
+            per_pass.append(np.stack([r.pose for r in answers]))
+        return per_pass, np.array([r.score for r in answers])
 
     def close(self) -> None:
         super().close()
@@ -195,7 +200,7 @@ def make_refiner(cfg: EvalConfig,
             raise ValueError("--passes and --polish render the objects again: a BOP set needs --meshes "
                              "(its models folder)")
         return OnnxGMFlowPasses(cfg.model, cfg.threads, cfg.default_iterations, objects, cfg.polish, cfg.pose_readout,
-                                cfg.never_worse, cfg.templates)
+                                cfg.never_worse, cfg.templates, PassPolicy(cfg.pass_answer, cfg.pass_stop_score))
     if cfg.backend == "onnx":
         return OnnxGMFlow(cfg.model, cfg.threads, cfg.pose_readout, cfg.default_iterations, cfg.never_worse, objects,
                           cfg.templates)

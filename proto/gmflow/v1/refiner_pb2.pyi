@@ -275,7 +275,7 @@ class GetServerInfoRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class ServerInfo(_message.Message):
-    __slots__ = ("model", "model_sha256", "input_size", "default_iterations", "max_iterations", "max_image_pixels", "max_objects_per_request", "version", "default_track_iterations", "default_passes", "max_passes", "default_polish_iterations", "max_polish_iterations", "max_streams", "pose_readout", "score_kind", "never_worse", "track_lost_score", "workers", "queue_size", "max_batch", "max_batch_delay_ms")
+    __slots__ = ("model", "model_sha256", "input_size", "default_iterations", "max_iterations", "max_image_pixels", "max_objects_per_request", "version", "default_track_iterations", "default_passes", "max_passes", "default_polish_iterations", "max_polish_iterations", "max_streams", "pose_readout", "score_kind", "never_worse", "track_lost_score", "workers", "queue_size", "max_batch", "max_batch_delay_ms", "pass_answer", "pass_stop_score")
     MODEL_FIELD_NUMBER: _ClassVar[int]
     MODEL_SHA256_FIELD_NUMBER: _ClassVar[int]
     INPUT_SIZE_FIELD_NUMBER: _ClassVar[int]
@@ -298,6 +298,8 @@ class ServerInfo(_message.Message):
     QUEUE_SIZE_FIELD_NUMBER: _ClassVar[int]
     MAX_BATCH_FIELD_NUMBER: _ClassVar[int]
     MAX_BATCH_DELAY_MS_FIELD_NUMBER: _ClassVar[int]
+    PASS_ANSWER_FIELD_NUMBER: _ClassVar[int]
+    PASS_STOP_SCORE_FIELD_NUMBER: _ClassVar[int]
     model: str
     model_sha256: str
     input_size: int
@@ -320,4 +322,6 @@ class ServerInfo(_message.Message):
     queue_size: int
     max_batch: int
     max_batch_delay_ms: float
-    def __init__(self, model: _Optional[str] = ..., model_sha256: _Optional[str] = ..., input_size: _Optional[int] = ..., default_iterations: _Optional[int] = ..., max_iterations: _Optional[int] = ..., max_image_pixels: _Optional[int] = ..., max_objects_per_request: _Optional[int] = ..., version: _Optional[str] = ..., default_track_iterations: _Optional[int] = ..., default_passes: _Optional[int] = ..., max_passes: _Optional[int] = ..., default_polish_iterations: _Optional[int] = ..., max_polish_iterations: _Optional[int] = ..., max_streams: _Optional[int] = ..., pose_readout: _Optional[str] = ..., score_kind: _Optional[str] = ..., never_worse: _Optional[bool] = ..., track_lost_score: _Optional[float] = ..., workers: _Optional[int] = ..., queue_size: _Optional[int] = ..., max_batch: _Optional[int] = ..., max_batch_delay_ms: _Optional[float] = ...) -> None: ...
+    pass_answer: str
+    pass_stop_score: float
+    def __init__(self, model: _Optional[str] = ..., model_sha256: _Optional[str] = ..., input_size: _Optional[int] = ..., default_iterations: _Optional[int] = ..., max_iterations: _Optional[int] = ..., max_image_pixels: _Optional[int] = ..., max_objects_per_request: _Optional[int] = ..., version: _Optional[str] = ..., default_track_iterations: _Optional[int] = ..., default_passes: _Optional[int] = ..., max_passes: _Optional[int] = ..., default_polish_iterations: _Optional[int] = ..., max_polish_iterations: _Optional[int] = ..., max_streams: _Optional[int] = ..., pose_readout: _Optional[str] = ..., score_kind: _Optional[str] = ..., never_worse: _Optional[bool] = ..., track_lost_score: _Optional[float] = ..., workers: _Optional[int] = ..., queue_size: _Optional[int] = ..., max_batch: _Optional[int] = ..., max_batch_delay_ms: _Optional[float] = ..., pass_answer: _Optional[str] = ..., pass_stop_score: _Optional[float] = ...) -> None: ...
