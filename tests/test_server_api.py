@@ -207,9 +207,10 @@ def test_more_passes_render_again_and_continue_the_trace(stub, scenes, demo_cata
 
 def test_polish_iterations_run_the_classical_polish_after_the_last_pass(stub, scenes, demo_catalog):
     """polish_iterations = 2 after (up to) three passes: the trace gets the polish's poses after
-    the passes' steps, the polish starts at the passes' answer, its time is reported, and an unset field means the server default (off).  On
-    these well-visible scenes the polish must not make the median error worse (synth-v1's
-    measured gain: README, "Polish"); the per-scene ADD is printed for the record."""
+    the passes' steps, the polish starts at the passes' answer, its time is reported, and an
+    unset field means the server default (off).  On these well-visible scenes the polish must
+    not make the median error worse (synth-v1's measured gain: README, "Polish"); the
+    per-scene ADD is printed for the record."""
     passes, polished = [], []
     for scene in scenes[:6]:
         plain = stub.RefinePose(refine_request(scene, iterations=4, passes=3), timeout=TIMEOUT_S)
