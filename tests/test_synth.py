@@ -166,3 +166,18 @@ def test_flat_objects_are_one_colour(samples):
         return chroma.std(axis=0).mean()
 
     assert albedo_spread(flat) < 0.01 < albedo_spread(samples[0])
+
+
+def test_gmflow_synth_keeps_a_training_splits_full_images_when_asked(tmp_path):
+    """``--full-image`` on a training split stores the camera image and scene depth (as the
+    benchmarks do), so passes can be evaluated on held-out training-split samples."""
+    from model_export.synth import main  # noqa: PLC0415
+
+    main(["--split", "train", "--seed", "7", "--num-samples", "2", "--shard-size", "2", "--workers", "1",
+          "--crop-size", str(CROP), "--full-image", "--out", str(tmp_path / "full")])
+    main(["--split", "train", "--seed", "7", "--num-samples", "2", "--shard-size", "2", "--workers", "1",
+          "--crop-size", str(CROP), "--out", str(tmp_path / "crops")])
+    full, crops = (np.load(tmp_path / name / "shard_00000.npz") for name in ("full", "crops"))
+    assert full["image"].shape == (2, 480, 640, 3) and "scene_depth" in full.files
+    assert "image" not in crops.files
+    np.testing.assert_array_equal(full["target"], crops["target"])  # the same samples, only more kept
