@@ -211,7 +211,9 @@ def fit_logistic(x: np.ndarray, y: np.ndarray,
     return mean, scale, knots, result.x[:-1], float(result.x[-1])
 
 
-def _head(features, mean, scale, knots, weights, bias, iso_x=(0.0, 1.0), iso_y=(0.0, 1.0)) -> LogisticHead:
+def logistic_head(features, mean, scale, knots, weights, bias, iso_x=(0.0, 1.0), iso_y=(0.0, 1.0)) -> LogisticHead:
+    """The service's head (service.calibration.LogisticHead) from a fit's arrays; the identity
+    isotonic map unless one is given."""
     return LogisticHead(tuple(features), mean, scale, tuple(tuple(k) for k in knots), weights, bias,
                         np.asarray(iso_x, float), np.asarray(iso_y, float))
 
@@ -227,7 +229,7 @@ def out_of_fold(x: np.ndarray, y: np.ndarray, fold: np.ndarray, l2: float) -> np
     names = tuple(FEATURE_NAMES[: x.shape[1]])  # placeholders: logistic() takes the head's own columns
     for f in np.unique(fold):
         train = fold != f
-        oof[~train] = _head(names, *fit_logistic(x[train], y[train], l2)).logistic(x[~train])
+        oof[~train] = logistic_head(names, *fit_logistic(x[train], y[train], l2)).logistic(x[~train])
     return oof
 
 
@@ -250,7 +252,7 @@ def fit_head(table: dict[str, np.ndarray], features: tuple[str, ...], y: np.ndar
     x = table["features"][:, [list(table["feature_names"]).index(n) for n in features]]
     oof = out_of_fold(x, y, fold, l2)
     iso_x, iso_y = isotonic_map(oof, y)
-    head = _head(features, *fit_logistic(x, y, l2), iso_x, iso_y)
+    head = logistic_head(features, *fit_logistic(x, y, l2), iso_x, iso_y)
     return head, np.interp(oof, iso_x, iso_y)
 
 

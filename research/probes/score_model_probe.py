@@ -28,7 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from model_export.calibrate import Labels, _head, fit_logistic, hinge_design, load_table, merge, with_derived_features
+from model_export.calibrate import (Labels, fit_logistic, hinge_design, load_table, logistic_head, merge,
+                                   with_derived_features)
 from model_export.evaluation.report import auroc
 from service.score_features import POSE_FEATURES
 
@@ -46,7 +47,7 @@ def design_matrices(features: tuple[str, ...], x: np.ndarray, x_check: np.ndarra
     """The shipped head's basis (``model_export.calibrate.hinge_design``, fitted on ``x``) of both
     tables, a constant column appended."""
     mean, scale, knots, basis = hinge_design(x)
-    check_basis = _head(features, mean, scale, knots, np.zeros(basis.shape[1]), 0.0).basis(x_check)
+    check_basis = logistic_head(features, mean, scale, knots, np.zeros(basis.shape[1]), 0.0).basis(x_check)
     return np.c_[basis, np.ones(len(basis))], np.c_[check_basis, np.ones(len(check_basis))]
 
 
@@ -66,9 +67,9 @@ def main(argv: list[str] | None = None) -> None:
           f"{len(features)} features\n")
 
     print("check AUROC by model")
-    shipped = _head(features, *fit_logistic(x, y, 3.0)).logistic(x_check)  # the shipped --l2 3
+    shipped = logistic_head(features, *fit_logistic(x, y, 3.0)).logistic(x_check)  # the shipped --l2 3
     for l2 in (0.3, 1.0, 3.0, 10.0, 30.0):
-        p = _head(features, *fit_logistic(x, y, l2)).logistic(x_check)
+        p = logistic_head(features, *fit_logistic(x, y, l2)).logistic(x_check)
         print(f"  {f'additive logistic, l2 {l2}':48s}{auroc(p, y_check):.4f}")
     design, design_check = design_matrices(features, x, x_check)
     for clip in (0.3, 0.5, 1.0):
@@ -76,7 +77,8 @@ def main(argv: list[str] | None = None) -> None:
         for ridge in (1.0, 10.0, 100.0):
             weights = np.linalg.solve(design.T @ design + ridge * np.eye(design.shape[1]), design.T @ target)
             print(f"  {f'log-error ridge, clip {clip} d, ridge {ridge}':48s}{auroc(-(design_check @ weights), y_check):.4f}")
-    ordinal = np.mean([_head(features, *fit_logistic(x, error < t, 3.0)).logistic(x_check) for t in (0.05, 0.1, 0.2)], 0)
+    ordinal = np.mean([logistic_head(features, *fit_logistic(x, error < t, 3.0)).logistic(x_check)
+                       for t in (0.05, 0.1, 0.2)], 0)
     print(f"  {'ordinal mean of 0.05 / 0.1 / 0.2 d heads':48s}{auroc(ordinal, y_check):.4f}")
     try:
         from sklearn.ensemble import HistGradientBoostingClassifier  # noqa: PLC0415
