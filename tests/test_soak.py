@@ -89,7 +89,8 @@ def workload(demo_catalog) -> list[tuple[str, object]]:
 
 
 def test_soak(shipped_model_dir, workload):
-    with ServerProcess(model=shipped_model_dir, workers=WORKERS, queue_size=QUEUE) as server:
+    # every pass asked for runs: the two-pass request renders twice even where its first pass scores high
+    with ServerProcess("--pass-stop-score", "0", model=shipped_model_dir, workers=WORKERS, queue_size=QUEUE) as server:
         with server.channel() as channel:
             stub = pb_grpc.PoseRefinerStub(channel)
             probe = workload[0][1]
