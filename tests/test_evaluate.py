@@ -170,6 +170,10 @@ def test_evaluate_with_passes_reports_one_column_per_pass(tiny_set, tmp_path):
     np.testing.assert_allclose(two["add"][:, 1], one["add"][:, 2], atol=1e-9)
     assert not np.allclose(two["add"][:, 2], two["add"][:, 1])
     assert report["add_recall_pct"]["ADD-0.1d all"]["pass=1"] == single["add_recall_pct"]["ADD-0.1d all"]["N=2"]
+    ran = two["passes_run"]  # the pass policy stops a sample whose first pass scored 0.9 or more
+    assert set(ran) <= {1, 2} and report["mean_passes_run"]["all"] == pytest.approx(ran.mean(), abs=1e-3)
+    np.testing.assert_array_equal(two["add"][ran == 1, 2], two["add"][ran == 1, 1])
+    assert "passes_run" not in one.files
 
 
 def test_evaluate_with_polish_adds_one_column_after_the_passes(tiny_set, tmp_path):

@@ -41,6 +41,7 @@ class SampleErrors:
     appearance: np.ndarray | None = None  # (S,) int: index into APPEARANCE_CLASSES; None = the set has none
     score_kind: str = ""  # what ``score`` means (service.calibration); "" = the refiner gives none
     initial_kept: np.ndarray | None = None  # (S,) bool: the never-worse guard returned the initial pose (when on)
+    passes_run: np.ndarray | None = None  # (S,) int: passes each sample ran (the pass policy's); None = one pass
 
 
 def with_true_depth(pose: np.ndarray, pose_gt: np.ndarray) -> np.ndarray:
@@ -69,6 +70,7 @@ def run(cfg: EvalConfig, progress: bool = True) -> SampleErrors:
     final = np.zeros((n, 4, 4))
     symmetric = np.zeros(n, dtype=bool)
     kept = np.zeros(n, dtype=bool)
+    passes_run = np.ones(n, dtype=int)
     # sets that flag symmetric samples themselves (their objects are not in a catalog) get ADD-S there
     flagged = data["symmetric"].astype(bool) if "symmetric" in data else None
     seconds = 0.0
@@ -100,6 +102,8 @@ def run(cfg: EvalConfig, progress: bool = True) -> SampleErrors:
         poses, batch_scores = refiner.refine(batch, n_max)
         seconds += time.perf_counter() - t0
         scores[idx] = batch_scores
+        if hasattr(refiner, "passes_run"):  # the full-image refiner: its pass policy may stop objects early
+            passes_run[idx] = refiner.passes_run
         for j, i in enumerate(idx):
             gt = batch["pose_gt"][j].astype(np.float64)
             pts = batch["points"][j].astype(np.float64)
@@ -131,4 +135,5 @@ def run(cfg: EvalConfig, progress: bool = True) -> SampleErrors:
                         vsd, symmetric, vsd_note, trans, add_true_depth, flagged,
                         data["appearance_class"].astype(int) if "appearance_class" in data else None,
                         # what the scores mean: the service's loops and the PyTorch model say; others give none
-                        getattr(refiner, "score_kind", ""), kept if cfg.never_worse else None)
+                        getattr(refiner, "score_kind", ""), kept if cfg.never_worse else None,
+                        passes_run if cfg.full_image_passes else None)

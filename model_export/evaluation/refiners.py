@@ -108,6 +108,7 @@ class OnnxGMFlowPasses(OnnxGMFlow):
         self.pipeline = RefinementPipeline(self.model, self.catalog, RendererPool(size, size),
                                            pose_readout=pose_readout or None, passes=passes)
         self.images = ShardArrays("--passes")
+        self.passes_run = np.zeros(0, dtype=int)  # (B,) the last batch's passes per sample
 
     def attach(self, data: dict[str, np.ndarray]) -> None:
         self.images.attach(data)
@@ -129,6 +130,7 @@ class OnnxGMFlowPasses(OnnxGMFlow):
                                                        [latest[j]], self.steps)[0][0]
                 answers[j] = policy.answer_after(answers[j], latest[j])
             per_pass.append(np.stack([r.pose for r in answers]))
+        self.passes_run = np.array([r.passes for r in latest])
         if self.polish_iterations:
             for j, index in enumerate(batch["index"]):
                 answers[j] = self.pipeline.polish(self.images[int(index)], batch["K"][j].astype(np.float64),

@@ -114,6 +114,9 @@ def summarize(err: SampleErrors, cfg: EvalConfig) -> dict:
         **({} if err.initial_kept is None else {"initial_kept_pct": {
             name: round(100 * float(err.initial_kept[sel].mean()), 2) if sel.any() else float("nan")
             for name, sel in groups.items()}}),
+        **({} if err.passes_run is None else {"mean_passes_run": {
+            name: round(float(err.passes_run[sel].mean()), 3) if sel.any() else float("nan")
+            for name, sel in groups.items()}}),
         "seconds_per_refinement": round(err.seconds, 5),
         "seconds_note": f"wall time of the refiner per sample at batch {cfg.batch_size}, {cfg.threads} threads, "
                         + (f"{cfg.passes} passes of N={cfg.default_iterations}"
@@ -168,6 +171,9 @@ def markdown(report: dict) -> str:
     for group, share in report.get("initial_kept_pct", {}).items():
         lines.append(f"| initial pose kept (never worse, %) {group} | "
                      + " | ".join(str(share) if c == default else "" for c in cols) + " |")
+    for group, mean in report.get("mean_passes_run", {}).items():
+        lines.append(f"| passes run (mean, the pass policy's) {group} | "
+                     + " | ".join(str(mean) if c == default else "" for c in cols) + " |")
     budget = report.get("error_budget") or {}
     if budget:
         trans = budget["median_translation_error_over_diameter"]
@@ -221,6 +227,8 @@ def evaluate(cfg: EvalConfig, progress: bool = True, command: str = "") -> dict:
     extra = {} if err.vsd is None else {"vsd": err.vsd}
     if err.initial_kept is not None:
         extra["initial_kept"] = err.initial_kept
+    if err.passes_run is not None:
+        extra["passes_run"] = err.passes_run
     np.savez_compressed(out / "errors.npz", add=err.add, rot_deg=err.rot_deg, score=err.score,
                         diameter=err.diameter, visib=err.visib, object_id=err.object_id,
                         translation_err=err.translation_err, add_true_depth=err.add_true_depth, **extra)
