@@ -115,7 +115,7 @@ class RecordingPipeline(RefinementPipeline):
     def iterate(self, prepared, iterations, return_trace=False, check=lambda: None, times=None):
         results, times, n = super().iterate(prepared, iterations, return_trace, check, times)
         if not self.passes_seen:
-            self.passes_seen.append(results)  # pass 1 (later passes' loops are recorded as their pass)
+            self.passes_seen.append(results)  # pass 1; later loops run inside another_pass, recorded there
         return results, times, n
 
     def another_pass(self, *args, **kwargs):
@@ -127,13 +127,15 @@ class RecordingPipeline(RefinementPipeline):
 def test_the_pipeline_returns_the_best_scored_of_its_passes(pipeline, scene):
     best = RecordingPipeline(pipeline.model, pipeline.catalog, pipeline.renderers,
                              passes=PassPolicy(answer="best_score", stop_score=0.0))
-    answers, _, _ = best.refine(scene.image, scene.K, _targets(scene), RefineOptions(ITERATIONS, passes=3))
+    answers, _, _ = best.refine(scene.image, scene.K, _targets(scene),
+                                RefineOptions(ITERATIONS, passes=3, return_trace=True))
     assert len(best.passes_seen) == 3
     for i, answer in enumerate(answers):
         scores = [results[i].score for results in best.passes_seen]
         latest_best = len(scores) - 1 - int(np.argmax(scores[::-1]))  # a tie goes to the later pass
         np.testing.assert_array_equal(answer.pose, best.passes_seen[latest_best][i].pose)
         assert answer.score == max(scores) and answer.passes == 3
+        assert len(answer.trace) == 3 * ITERATIONS  # every pass's steps, whichever pass answers
         np.testing.assert_array_equal(answer.trace, best.passes_seen[-1][i].trace)
 
 
