@@ -73,7 +73,8 @@ class ServerConfig:
                                   minimum=1, server_info="default_passes")
     max_passes: int = setting(4, help="most passes a request may ask for", minimum=1, server_info="max_passes")
     # A later pass can wander off a pose an earlier one had right; the score says which to keep
-    # (chosen on held-out training-split samples, docs/accuracy.md#passes).
+    # (chosen on held-out training-split samples, docs/accuracy.md#passes).  The choices are
+    # service.pipeline.PASS_ANSWERS, written out: the container's health probe imports this module.
     pass_answer: str = setting("best_score", help="which of a request's passes answers: best_score (the "
                                                   "best-scored pass) or last", choices=("best_score", "last"),
                                server_info="pass_answer")

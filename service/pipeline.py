@@ -384,10 +384,10 @@ class RefinementPipeline:
         results, times, n = self.iterate(prepared, options.iterations, trace, check, times)
         answers = results
         for _ in range(1, options.passes):
-            results, more = self.another_pass(image, K, results, options.iterations, trace, check, times)
+            results, answers, more = self.pass_again(image, K, results, answers, options.iterations, trace, check,
+                                                     times)
             if not more:
                 break
-            answers = [self.pass_policy.answer_after(a, r) for a, r in zip(answers, results)]
         if options.polish_iterations:
             answers = self.polish(image, K, answers, options.polish_iterations, trace, check, times)
         return answers, times, n
@@ -429,6 +429,22 @@ class RefinementPipeline:
             refiner = ClassicalRefiner(None, self.polish_renderers.get(), config=self.polish_config)
             self._polishers.refiner = refiner
         return refiner
+
+    def pass_again(
+        self,
+        image: np.ndarray,
+        K: np.ndarray,
+        latest: Sequence[RefinementResult],
+        answers: Sequence[RefinementResult],
+        iterations: int,
+        return_trace: bool = False,
+        check: Callable[[], None] = lambda: None,
+        times: StageTimes | None = None,
+    ) -> tuple[list[RefinementResult], list[RefinementResult], int]:
+        """:meth:`another_pass` from each object's ``latest`` result, then the pass policy's answers
+        given the ``answers`` before it: (newest results, answers, how many took the pass)."""
+        latest, took = self.another_pass(image, K, latest, iterations, return_trace, check, times)
+        return latest, [self.pass_policy.answer_after(a, r) for a, r in zip(answers, latest)], took
 
     def another_pass(
         self,

@@ -202,7 +202,7 @@ def test_more_passes_render_again_and_continue_the_trace(stub, scenes, demo_cata
                                                   objects=[pb.ObjectPose(object_id=scenes[0].object_ids[0],
                                                                          initial_pose=pose_message(scenes[0].poses_init[0]))],
                                                   passes=2), timeout=TIMEOUT_S)
-    assert [r.passes_run for r in many.results] == [passes_run[0] if passes_run[0] < 2 else 2]
+    assert [r.passes_run for r in many.results] == [min(passes_run[0], 2)]
 
 
 def test_polish_iterations_run_the_classical_polish_after_the_last_pass(stub, scenes, demo_catalog):

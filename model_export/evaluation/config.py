@@ -7,6 +7,7 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+from service.pipeline import PASS_ANSWERS
 from service.readout import READOUTS
 from service.settings import setting
 
@@ -29,7 +30,7 @@ class EvalConfig:
     passes: int = setting(1, help="render-and-refine passes of --default-iterations steps (gmflow/onnx; needs full "
                                   "images)", minimum=1)
     pass_answer: str = setting("best_score", help="which pass answers after more than one (the service's "
-                                                  "--pass-answer)", choices=("best_score", "last"))
+                                                  "--pass-answer)", choices=PASS_ANSWERS)
     pass_stop_score: float = setting(0.9, help="an object whose pass scores at least this takes no further pass "
                                                "(the service's --pass-stop-score; 0 = off)", minimum=0.0, maximum=1.0)
     polish: int = setting(0, help="classical polish iterations after the last pass (gmflow/onnx; needs full images)",

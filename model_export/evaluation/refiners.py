@@ -123,12 +123,10 @@ class OnnxGMFlowPasses(OnnxGMFlow):
         latest, _, _ = self.pipeline.iterate(self.prepared(batch), self.steps)
         answers = list(latest)  # what the service would return after each pass (its pass policy's answer)
         per_pass = [np.stack([r.pose for r in answers])]
-        policy = self.pipeline.pass_policy
         for _ in range(1, passes):
             for j, index in enumerate(batch["index"]):
-                latest[j] = self.pipeline.another_pass(self.images[int(index)], batch["K"][j].astype(np.float64),
-                                                       [latest[j]], self.steps)[0][0]
-                answers[j] = policy.answer_after(answers[j], latest[j])
+                (latest[j],), (answers[j],), _ = self.pipeline.pass_again(
+                    self.images[int(index)], batch["K"][j].astype(np.float64), [latest[j]], [answers[j]], self.steps)
             per_pass.append(np.stack([r.pose for r in answers]))
         self.passes_run = np.array([r.passes for r in latest])
         if self.polish_iterations:

@@ -38,6 +38,12 @@ MOVE_GATES_D = (0.0, 0.005, 0.01, 0.02, 0.03, 0.05, 0.08, 0.12)
 SCORE_GATES = (None, 0.9, 0.7, 0.5, 0.3)  # None: every pass asked for runs
 
 
+def scored_by_adds(data: dict[str, np.ndarray], i: int) -> bool:
+    """Whether sample ``i``'s poses count by ADD-S: flagged symmetric, or with symmetries in its shard."""
+    flagged = bool(data["symmetric"][i]) if "symmetric" in data else False
+    return flagged or ("symmetries" in data and len(shard_symmetries(data["symmetries"][i])) > 1)
+
+
 def run_passes(args, data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """Per sample and pass: ADD(-S) error and move (diameters), score, and seconds per pass."""
     model = OnnxRefinerModel(args.model, intra_op_threads=args.threads)
@@ -59,7 +65,6 @@ def run_passes(args, data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         image, K = images[i], data["K"][i].astype(np.float64)
         pose0, gt = data["pose_init"][i].astype(np.float64), data["pose_gt"][i].astype(np.float64)
         points, diameter = data["points"][i].astype(np.float64), float(data["diameter"][i])
-        syms = shard_symmetries(data["symmetries"][i]) if "symmetries" in data else [np.eye(4)]
         pipeline.contour_templates(oid)  # built (or read) before the clock: the service does it at warm-up
         t0 = time.perf_counter()
         results, _, _ = pipeline.refine(image, K, [RefineTarget(oid, pose0)], options)
@@ -70,7 +75,7 @@ def run_passes(args, data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
                 results, _ = pipeline.another_pass(image, K, results, args.iterations)
             seconds[i, k] = time.perf_counter() - t0
             r = results[0]
-            err[i, k] = metrics.add_or_adds(r.pose, gt, points, symmetric or len(syms) > 1) / diameter
+            err[i, k] = metrics.add_or_adds(r.pose, gt, points, scored_by_adds(data, i)) / diameter
             moved[i, k] = metrics.add(r.pose, start, points) / diameter  # mean point displacement
             score[i, k] = r.score
             start = r.pose
@@ -132,10 +137,9 @@ def main(argv: list[str] | None = None) -> None:
         print(line + f"{ran.mean():10.2f}{f'{lost} / {gained}, p = {p:.3f}':>22s}")
     print("by appearance:")
     print("\n".join(appearance_table(correct, appearance_groups(data), width)))
-    symmetric = data["symmetric"].astype(bool) if "symmetric" in data else np.zeros(n, bool)
     start_err = np.array([metrics.add_or_adds(data["pose_init"][i].astype(np.float64),
                                               data["pose_gt"][i].astype(np.float64),
-                                              data["points"][i].astype(np.float64), bool(symmetric[i]))
+                                              data["points"][i].astype(np.float64), scored_by_adds(data, i))
                           for i in range(n)]) / data["diameter"]
     print("ended worse than the start (> 0.01 d): " + ", ".join(
         f"{label} {100 * (variants[label][0] > start_err + 0.01).mean():.1f} %"
